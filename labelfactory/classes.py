@@ -1,0 +1,187 @@
+"""Class vocabulary, dataset name maps, seen/unseen splits and common-knowledge size priors.
+
+The vocabulary is the 10 nuScenes detection classes, in the devkit's evaluation order. Every
+dataset adapter maps its own category names into it through :func:`to_detection_class`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from labelfactory.errors import UnknownClassError
+
+#: The 10 nuScenes detection classes, in nuscenes-devkit ``class_range`` order.
+CLASSES: tuple[str, ...] = (
+    "car",
+    "truck",
+    "bus",
+    "trailer",
+    "construction_vehicle",
+    "pedestrian",
+    "motorcycle",
+    "bicycle",
+    "traffic_cone",
+    "barrier",
+)
+CLASS_INDEX: dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
+
+#: nuScenes category -> detection class (devkit ``category_to_detection_name``).
+NUSCENES_CATEGORY_MAP: dict[str, str] = {
+    "movable_object.barrier": "barrier",
+    "vehicle.bicycle": "bicycle",
+    "vehicle.bus.bendy": "bus",
+    "vehicle.bus.rigid": "bus",
+    "vehicle.car": "car",
+    "vehicle.construction": "construction_vehicle",
+    "vehicle.motorcycle": "motorcycle",
+    "human.pedestrian.adult": "pedestrian",
+    "human.pedestrian.child": "pedestrian",
+    "human.pedestrian.construction_worker": "pedestrian",
+    "human.pedestrian.police_officer": "pedestrian",
+    "movable_object.trafficcone": "traffic_cone",
+    "vehicle.trailer": "trailer",
+    "vehicle.truck": "truck",
+}
+
+#: KITTI object label type -> detection class. ``DontCare`` and ``Misc`` map to None (not GT).
+KITTI_TYPE_MAP: dict[str, str | None] = {
+    "Car": "car",
+    "Van": "car",
+    "Truck": "truck",
+    "Pedestrian": "pedestrian",
+    "Person_sitting": "pedestrian",
+    "Cyclist": "bicycle",
+    "Tram": None,
+    "Misc": None,
+    "DontCare": None,
+}
+
+#: nuScenes category names the dataset uses but the detection benchmark ignores.
+NUSCENES_IGNORED_PREFIXES: tuple[str, ...] = (
+    "animal",
+    "human.pedestrian.personal_mobility",
+    "human.pedestrian.stroller",
+    "human.pedestrian.wheelchair",
+    "movable_object.debris",
+    "movable_object.pushable_pullable",
+    "static_object.bicycle_rack",
+    "vehicle.emergency",
+)
+
+#: Common-knowledge object sizes (l, w, h) in metres: typical manufacturer / road-code figures,
+#: *not* statistics of any annotated dataset, so unseen classes get no label leak. Sources:
+#: a mid-size sedan (~4.5 x 1.8 x 1.5 m), a rigid delivery truck (~7 x 2.5 x 3 m), a 12 m city
+#: bus (2.55 m wide, 3.2 m high, EU limits), a semi-trailer (~12 x 2.55 x 3.8 m), a compact
+#: excavator/loader (~6 x 2.8 x 3 m), an adult (~0.6 x 0.6 x 1.75 m), a motorcycle (~2.1 x 0.8 x
+#: 1.4 m with rider), a bicycle (~1.75 x 0.6 x 1.3 m with rider), a 70 cm road cone (0.4 x 0.4 x
+#: 0.75 m incl. base) and a jersey/plastic road barrier element (~2 m long, 0.6 m deep, 1 m high).
+COMMON_SIZE_PRIORS: dict[str, tuple[float, float, float]] = {
+    "car": (4.5, 1.85, 1.55),
+    "truck": (7.0, 2.5, 3.0),
+    "bus": (11.5, 2.55, 3.2),
+    "trailer": (12.0, 2.55, 3.8),
+    "construction_vehicle": (6.0, 2.8, 3.0),
+    "pedestrian": (0.6, 0.6, 1.75),
+    "motorcycle": (2.1, 0.8, 1.4),
+    "bicycle": (1.75, 0.6, 1.3),
+    "traffic_cone": (0.4, 0.4, 0.75),
+    "barrier": (0.6, 2.0, 1.0),
+}
+
+#: nuScenes train-set mean sizes (OpenPCDet anchors), used only by the FnP-faithful GBS preset
+#: for comparison with the paper. They leak unseen-class statistics; the default preset uses
+#: :data:`COMMON_SIZE_PRIORS`.
+NUSCENES_MEAN_SIZES: dict[str, tuple[float, float, float]] = {
+    "car": (4.63, 1.97, 1.74),
+    "truck": (6.93, 2.51, 2.84),
+    "construction_vehicle": (6.37, 2.85, 3.19),
+    "bus": (10.5, 2.94, 3.47),
+    "trailer": (12.29, 2.90, 3.87),
+    "barrier": (0.50, 2.53, 0.98),
+    "motorcycle": (2.11, 0.77, 1.47),
+    "bicycle": (1.70, 0.60, 1.28),
+    "pedestrian": (0.73, 0.67, 1.77),
+    "traffic_cone": (0.41, 0.41, 1.07),
+}
+
+
+@dataclass(frozen=True)
+class Split:
+    """A seen/unseen partition of :data:`CLASSES`."""
+
+    name: str
+    seen: tuple[str, ...]
+    unseen: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        for c in (*self.seen, *self.unseen):
+            check_class(c, where=f"split {self.name!r}")
+        overlap = set(self.seen) & set(self.unseen)
+        if overlap:
+            raise UnknownClassError(
+                f"classes {sorted(overlap)} are both seen and unseen",
+                where=f"split {self.name!r}",
+                fix="list each class in exactly one of seen/unseen",
+            )
+
+    def is_seen(self, name: str) -> bool:
+        return name in self.seen
+
+
+_NOVEL4_UNSEEN = ("truck", "bus", "motorcycle", "traffic_cone")
+_NOVEL7_SEEN = ("car", "bicycle", "pedestrian")
+
+SPLITS: dict[str, Split] = {
+    "novel4": Split("novel4", tuple(c for c in CLASSES if c not in _NOVEL4_UNSEEN), _NOVEL4_UNSEEN),
+    "novel7": Split("novel7", _NOVEL7_SEEN, tuple(c for c in CLASSES if c not in _NOVEL7_SEEN)),
+}
+
+
+def check_class(name: str, where: str | None = None) -> str:
+    """Return ``name`` if it is a detection class, else raise :class:`UnknownClassError`."""
+    if name not in CLASS_INDEX:
+        raise UnknownClassError(
+            f"unknown class {name!r}",
+            where=where,
+            fix=f"use one of {', '.join(CLASSES)} (or map the dataset name in labelfactory.classes)",
+        )
+    return name
+
+
+def get_split(name: str, seen: list[str] | None = None, unseen: list[str] | None = None) -> Split:
+    """A named split, or a user-defined one when ``seen``/``unseen`` are given."""
+    if seen is not None or unseen is not None:
+        seen_t = tuple(seen or [c for c in CLASSES if c not in (unseen or [])])
+        unseen_t = tuple(unseen or [c for c in CLASSES if c not in seen_t])
+        return Split(name, seen_t, unseen_t)
+    if name not in SPLITS:
+        raise UnknownClassError(
+            f"unknown split {name!r}",
+            where="classes.split",
+            fix=f"use one of {sorted(SPLITS)} or give classes.seen / classes.unseen lists",
+        )
+    return SPLITS[name]
+
+
+def to_detection_class(dataset: str, name: str) -> str | None:
+    """Map a dataset-specific category to a detection class; None means 'not a GT object'.
+
+    Raises :class:`UnknownClassError` for names the map has never seen, so a typo or a new
+    category never silently drops boxes.
+    """
+    if dataset == "nuscenes":
+        if name in NUSCENES_CATEGORY_MAP:
+            return NUSCENES_CATEGORY_MAP[name]
+        if name in CLASS_INDEX:
+            return name
+        if name.startswith(NUSCENES_IGNORED_PREFIXES):
+            return None
+    elif dataset == "kitti":
+        if name in KITTI_TYPE_MAP:
+            return KITTI_TYPE_MAP[name]
+    elif name in CLASS_INDEX:
+        return name
+    raise UnknownClassError(
+        f"category {name!r} has no detection-class mapping for dataset {dataset!r}",
+        fix="add it to the map in labelfactory/classes.py",
+    )

@@ -1,0 +1,1 @@
+"""Frame model and dataset adapters (nuscenes, nuscenes-info, kitti, synthetic)."""

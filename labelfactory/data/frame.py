@@ -1,0 +1,155 @@
+"""The one in-memory frame model every adapter produces and every stage consumes.
+
+A :class:`Frame` references its sensor files by path; points are loaded on demand with
+:func:`load_points` and validated (shape, finiteness) with a message naming the file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from labelfactory.errors import DataError
+from labelfactory.geometry.boxes import BOX_DIM
+
+#: Supported LiDAR file formats: name -> number of float32 values per point.
+POINT_FORMATS: dict[str, int] = {
+    "nuscenes_bin": 5,  # x, y, z, intensity, ring  (.pcd.bin)
+    "kitti_bin": 4,  # x, y, z, reflectance
+}
+
+
+@dataclass(frozen=True)
+class Camera:
+    """One camera of a frame.
+
+    ``K``: (3, 3) intrinsics in pixels. ``lidar2cam``: (4, 4), ``p_cam = lidar2cam @ p_lidar``,
+    camera frame = OpenCV (x right, y down, z forward). ``width``/``height`` in pixels.
+    """
+
+    name: str
+    image_path: str
+    K: np.ndarray
+    lidar2cam: np.ndarray
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        K = np.asarray(self.K, dtype=np.float64)
+        T = np.asarray(self.lidar2cam, dtype=np.float64)
+        where = f"camera {self.name} ({self.image_path})"
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+            raise DataError(f"intrinsics must be a finite 3x3 matrix, got shape {K.shape}", where=where,
+                            fix="check the calibration file of this camera")
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise DataError(f"lidar2cam must be a finite 4x4 matrix, got shape {T.shape}", where=where,
+                            fix="check the calibration file of this camera")
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise DataError(f"image size must be positive, got {self.width}x{self.height}", where=where,
+                            fix="check the dataset's image size")
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "lidar2cam", T)
+
+
+@dataclass(frozen=True)
+class GTBoxes:
+    """Ground-truth boxes of a frame. ``boxes`` (N, 7) in the box convention; ``classes`` (N,)
+    detection-class names; ``num_points`` (N,) LiDAR points in each box; ``ids`` (N,) stable
+    per-dataset annotation ids (nuScenes annotation token, ``<frame>:<k>`` elsewhere);
+    ``velocity`` (N, 2) m/s in the lidar frame (NaN when unknown)."""
+
+    boxes: np.ndarray
+    classes: np.ndarray
+    num_points: np.ndarray
+    ids: np.ndarray
+    velocity: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        b = np.asarray(self.boxes, dtype=np.float64).reshape(-1, BOX_DIM)
+        n = b.shape[0]
+        for name in ("classes", "num_points", "ids"):
+            if len(getattr(self, name)) != n:
+                raise DataError(f"GT {name} has {len(getattr(self, name))} entries for {n} boxes")
+        vel = np.full((n, 2), np.nan) if self.velocity is None else np.asarray(self.velocity, dtype=np.float64).reshape(n, 2)
+        object.__setattr__(self, "boxes", b)
+        object.__setattr__(self, "classes", np.asarray(self.classes, dtype=object))
+        object.__setattr__(self, "num_points", np.asarray(self.num_points, dtype=np.int64))
+        object.__setattr__(self, "ids", np.asarray(self.ids, dtype=object))
+        object.__setattr__(self, "velocity", vel)
+
+    def __len__(self) -> int:
+        return self.boxes.shape[0]
+
+    @classmethod
+    def empty(cls) -> "GTBoxes":
+        return cls(np.zeros((0, BOX_DIM)), np.zeros(0, dtype=object), np.zeros(0, np.int64), np.zeros(0, dtype=object))
+
+    def select(self, mask: np.ndarray) -> "GTBoxes":
+        return GTBoxes(self.boxes[mask], self.classes[mask], self.num_points[mask], self.ids[mask], self.velocity[mask])
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One LiDAR sweep with its cameras and (optional) GT.
+
+    ``lidar2ego`` / ``ego2global``: (4, 4) poses, identity when the dataset has none.
+    ``timestamp``: microseconds. ``lidar_format``: a key of :data:`POINT_FORMATS`.
+    """
+
+    frame_id: str
+    scene_id: str
+    timestamp: int
+    lidar_path: str
+    lidar_format: str
+    cameras: tuple[Camera, ...]
+    gt: GTBoxes = field(default_factory=GTBoxes.empty)
+    lidar2ego: np.ndarray = field(default_factory=lambda: np.eye(4))
+    ego2global: np.ndarray = field(default_factory=lambda: np.eye(4))
+    dataset: str = ""
+
+    def camera(self, name: str) -> Camera:
+        for cam in self.cameras:
+            if cam.name == name:
+                return cam
+        raise DataError(f"frame has no camera {name!r} (has {[c.name for c in self.cameras]})", where=f"frame {self.frame_id}")
+
+    def points(self) -> np.ndarray:
+        """The frame's LiDAR points, (P, C) float32 with C >= 4 (x, y, z, intensity, ...)."""
+        return load_points(self.lidar_path, self.lidar_format)
+
+
+def load_points(path: str | Path, fmt: str) -> np.ndarray:
+    """Read and validate a LiDAR file. Returns (P, C) float32, C = ``POINT_FORMATS[fmt]``.
+
+    Raises :class:`DataError` naming the file when it is missing, truncated (size not a multiple of
+    the point record), empty, or holds NaN/inf coordinates.
+    """
+    path = Path(path)
+    if fmt not in POINT_FORMATS:
+        raise DataError(f"unknown lidar format {fmt!r}", where=path, fix=f"use one of {sorted(POINT_FORMATS)}")
+    dims = POINT_FORMATS[fmt]
+    try:
+        raw = np.fromfile(path, dtype=np.float32)
+    except FileNotFoundError:
+        raise DataError("lidar file not found", where=path, fix="check the dataset root and that the file was copied") from None
+    except OSError as exc:
+        raise DataError(f"lidar file unreadable: {exc}", where=path, fix="check permissions / disk") from None
+    if raw.size % dims:
+        raise DataError(
+            f"lidar file holds {raw.size} float32 values, not a multiple of {dims} ({fmt}): truncated or wrong format",
+            where=path,
+            fix="re-copy the file or set the right lidar format",
+        )
+    pts = raw.reshape(-1, dims)
+    if pts.shape[0] == 0:
+        raise DataError("lidar file has no points", where=path, fix="drop this frame or re-export the sweep")
+    bad = ~np.all(np.isfinite(pts[:, :4]), axis=1)
+    if bad.any():
+        raise DataError(
+            f"{int(bad.sum())} of {pts.shape[0]} points have NaN/inf values",
+            where=path,
+            fix="clean the sweep (drop non-finite points) or drop the frame",
+        )
+    return pts

@@ -1,0 +1,1 @@
+"""Runtime: stage contract, DAG planning, executors (serial / dask.distributed), progress."""
