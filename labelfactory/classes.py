@@ -105,6 +105,17 @@ NUSCENES_MEAN_SIZES: dict[str, tuple[float, float, float]] = {
 }
 
 
+def check_class(name: str, where: str | None = None) -> str:
+    """Return ``name`` if it is a detection class, else raise :class:`UnknownClassError`."""
+    if name not in CLASS_INDEX:
+        raise UnknownClassError(
+            f"unknown class {name!r}",
+            where=where,
+            fix=f"use one of {', '.join(CLASSES)} (or map the dataset name in labelfactory.classes)",
+        )
+    return name
+
+
 @dataclass(frozen=True)
 class Split:
     """A seen/unseen partition of :data:`CLASSES`."""
@@ -135,17 +146,6 @@ SPLITS: dict[str, Split] = {
     "novel4": Split("novel4", tuple(c for c in CLASSES if c not in _NOVEL4_UNSEEN), _NOVEL4_UNSEEN),
     "novel7": Split("novel7", _NOVEL7_SEEN, tuple(c for c in CLASSES if c not in _NOVEL7_SEEN)),
 }
-
-
-def check_class(name: str, where: str | None = None) -> str:
-    """Return ``name`` if it is a detection class, else raise :class:`UnknownClassError`."""
-    if name not in CLASS_INDEX:
-        raise UnknownClassError(
-            f"unknown class {name!r}",
-            where=where,
-            fix=f"use one of {', '.join(CLASSES)} (or map the dataset name in labelfactory.classes)",
-        )
-    return name
 
 
 def get_split(name: str, seen: list[str] | None = None, unseen: list[str] | None = None) -> Split:

@@ -74,6 +74,8 @@ class Stage:
     when behaviour changes (invalidates cached shards). ``inputs``: upstream stage names.
     ``uses``: global config sections folded into this stage's cache key (e.g. ``classes``).
     ``resources``: dask worker resources the stage's tasks need (e.g. ``{"GPU": 1}``).
+    ``shard_metadata(cfg)``: extra key/values stored in each shard's schema metadata (e.g.
+    ``simulated: true`` for simulated detections).
     """
 
     name: str
@@ -87,6 +89,7 @@ class Stage:
     fit: Callable[[FitContext], None] | None = None
     uses: tuple[str, ...] = ("classes",)
     resources: dict[str, float] = field(default_factory=dict)
+    shard_metadata: Callable[[BaseModel], dict[str, str]] | None = None
     description: str = ""
 
     def __post_init__(self) -> None:

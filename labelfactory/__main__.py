@@ -1,0 +1,3 @@
+from labelfactory.cli import main
+
+main()

@@ -1,0 +1,221 @@
+"""The ``labelfactory`` command line: run, status, inspect, synth, one command per stage, and QA tools.
+
+Domain errors (:class:`labelfactory.errors.LabelFactoryError`) print one clear message and exit
+non-zero (1 failed, 2 usage/config, 3 partial: some frames skipped) without a traceback unless
+``--debug``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+from labelfactory import __version__
+from labelfactory.errors import LabelFactoryError
+
+app = typer.Typer(
+    name="labelfactory",
+    no_args_is_help=True,
+    rich_markup_mode="rich",
+    pretty_exceptions_show_locals=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+    help="Offline pseudo-label factory for open-world 3D object detection.",
+)
+console = Console()
+err_console = Console(stderr=True)
+_STATE = {"debug": False}
+
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="run config (TOML)", dir_okay=False)]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", "-s", help="override: section.key=value (repeatable)")]
+WorkersOpt = Annotated[Optional[int], typer.Option("--workers", "-w", help="local dask workers (1 = serial)")]
+SchedulerOpt = Annotated[Optional[str], typer.Option("--scheduler", envvar="DASK_SCHEDULER_ADDRESS", help="existing dask scheduler, tcp://HOST:PORT")]
+OnErrorOpt = Annotated[Optional[str], typer.Option("--on-error", help="fail (default) or skip: record failing frames and continue")]
+
+
+def handle_errors(fn):
+    """Map domain errors to a message and an exit code."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except LabelFactoryError as exc:
+            if _STATE["debug"]:
+                raise
+            err_console.print(f"[bold red]error:[/] {exc}", highlight=False, markup=True, soft_wrap=True)
+            raise typer.Exit(code=exc.exit_code) from None
+
+    return wrapper
+
+
+def _version(value: bool):
+    if value:
+        console.print(f"labelfactory {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main_callback(
+    debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="log more")] = False,
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="print the version")] = False,
+):
+    _STATE["debug"] = debug
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+
+
+def _load(config: Path | None, overrides: list[str] | None, workers=None, scheduler=None, on_error=None):
+    from labelfactory.config import load_config
+
+    extra = list(overrides or [])
+    if workers is not None:
+        extra.append(f"run.workers={workers}")
+    if scheduler:
+        extra.append(f'run.scheduler="{scheduler}"')
+    if on_error:
+        extra.append(f'run.on_error="{on_error}"')
+    return load_config(config, extra)
+
+
+def _runner(cfg):
+    from labelfactory.runtime.runner import Runner
+
+    return Runner(cfg, console=err_console)
+
+
+@app.command()
+@handle_errors
+def run(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    until: Annotated[Optional[str], typer.Option("--until", help="run this stage and everything it needs")] = None,
+    force: Annotated[Optional[list[str]], typer.Option("--force", help="recompute this stage (repeatable)")] = None,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+    on_error: OnErrorOpt = None,
+):
+    """Run every missing or stale stage in dependency order (resumes partial runs)."""
+    cfg = _load(config, set_, workers, scheduler, on_error)
+    runner = _runner(cfg)
+    try:
+        runner.run(until=until, force=force)
+    finally:
+        runner.close()
+
+
+@app.command()
+@handle_errors
+def status(config: ConfigOpt = None, set_: SetOpt = None):
+    """Per stage: shards done / total, stale, failed."""
+    from rich.table import Table
+
+    cfg = _load(config, set_)
+    runner = _runner(cfg)
+    plans = runner.plan()
+    table = Table(title=f"run {cfg.run.dir}")
+    for col in ("stage", "done", "total", "stale", "failed", "why stale"):
+        table.add_column(col)
+    for name, ps in plans.items():
+        done = sum(p.fresh for p in ps)
+        failed_dir = runner.stage_dir(name) / "_manifest" / "_failed"
+        failed = len(list(failed_dir.glob("*.json"))) if failed_dir.exists() else 0
+        reasons = sorted({p.reason for p in ps if not p.fresh})
+        table.add_row(name, str(done), str(len(ps)), str(len(ps) - done), str(failed), ", ".join(reasons))
+    console.print(table)
+
+
+@app.command()
+@handle_errors
+def inspect(path: Annotated[Path, typer.Argument(help="a shard (.parquet) or a stage directory")],
+            rows: Annotated[int, typer.Option("--rows", "-n", help="rows to show")] = 5):
+    """Print a shard's schema, metadata, row groups, row count and first rows."""
+    from labelfactory.store.inspect import describe
+
+    console.print(describe(path, rows), highlight=False, markup=False)
+
+
+@app.command()
+@handle_errors
+def synth(
+    out: Annotated[Path, typer.Option("--out", help="dataset directory to write")] = Path("data/synthetic"),
+    frames: Annotated[int, typer.Option("--frames", help="number of frames")] = 40,
+    scenes: Annotated[int, typer.Option("--scenes", help="number of scenes")] = 4,
+    seed: Annotated[int, typer.Option("--seed", help="random seed")] = 0,
+    width: Annotated[int, typer.Option("--width", help="camera image width")] = 800,
+    height: Annotated[int, typer.Option("--height", help="camera image height")] = 450,
+):
+    """Generate a synthetic driving dataset in the nuScenes v1.0 table layout."""
+    from rich.progress import Progress
+
+    from labelfactory.data.synthetic import generate
+
+    with Progress(console=err_console, transient=True) as progress:
+        task = progress.add_task("synth", total=frames)
+        generate(out, frames=frames, scenes=scenes, seed=seed, width=width, height=height,
+                 progress=lambda n=1: progress.advance(task, n))
+    console.print(f"wrote {frames} frames in {scenes} scene(s) to {out}")
+
+
+@app.command("config")
+@handle_errors
+def show_config(config: ConfigOpt = None, set_: SetOpt = None):
+    """Print the effective configuration (defaults when no file is given) as TOML."""
+    import tomli_w
+
+    from labelfactory.config import config_to_dict
+
+    cfg = _load(config, set_)
+
+    def strip_none(o):
+        if isinstance(o, dict):
+            return {k: strip_none(v) for k, v in o.items() if v is not None}
+        return o
+
+    console.print(tomli_w.dumps(strip_none(config_to_dict(cfg))), highlight=False, markup=False)
+
+
+def _stage_command(name: str, description: str):
+    @handle_errors
+    def command(
+        config: ConfigOpt = None,
+        set_: SetOpt = None,
+        force: Annotated[bool, typer.Option("--force", help="recompute every shard of this stage")] = False,
+        workers: WorkersOpt = None,
+        scheduler: SchedulerOpt = None,
+        on_error: OnErrorOpt = None,
+    ):
+        cfg = _load(config, set_, workers, scheduler, on_error)
+        runner = _runner(cfg)
+        try:
+            runner.run(only=[name], force=[name] if force else None)
+        finally:
+            runner.close()
+
+    command.__doc__ = f"Run stage [bold]{name}[/]: {description} (upstream stages must be fresh)."
+    command.__name__ = f"stage_{name}"
+    return command
+
+
+def _register_stages() -> None:
+    from labelfactory.stages import all_stages
+
+    for name, stage in all_stages().items():
+        app.command(name, rich_help_panel="Stages")(_stage_command(name, stage.description))
+
+
+_register_stages()
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,183 @@
+"""Typed run configuration: one TOML file, a section per stage, ``--set`` overrides, canonical hashes.
+
+Layout of a config file::
+
+    [run]        name, dir, shard_size, workers, scheduler, retries, on_error
+    [dataset]    kind, root, version, ...            (labelfactory.data.adapters.DatasetConfig)
+    [classes]    split = "novel4" | "novel7" | custom seen/unseen lists
+    [<stage>]    one section per registered stage    (the stage's ``config_type``)
+
+Every section is a pydantic model with ``extra="forbid"``, so unknown or mistyped keys fail with a
+message naming ``section.key``. A stage's cache key hashes its own section plus the global sections
+it ``uses`` (canonical JSON, sorted keys), so changing a field invalidates exactly that stage and,
+through fingerprints, everything downstream.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, ValidationError, create_model
+
+from labelfactory.classes import Split, get_split
+from labelfactory.errors import ConfigError
+
+
+class Section(BaseModel):
+    """Base of every config section: unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class RunSection(Section):
+    """Where and how a run executes. Not part of any cache key except through shard layout."""
+
+    name: str = "demo"
+    dir: str = "runs/demo"
+    shard_size: int = 8
+    workers: int = 1
+    scheduler: str = ""
+    retries: int = 1
+    on_error: Literal["fail", "skip"] = "fail"
+
+
+class ClassesSection(Section):
+    """Seen/unseen split: a named one (``novel4``, ``novel7``) or explicit lists."""
+
+    split: str = "novel4"
+    seen: list[str] | None = None
+    unseen: list[str] | None = None
+
+    def split_obj(self) -> Split:
+        return get_split(self.split, self.seen, self.unseen)
+
+
+GLOBAL_SECTIONS = ("run", "dataset", "classes")
+
+
+def _config_model() -> type[BaseModel]:
+    from labelfactory.data.adapters import DatasetConfig
+    from labelfactory.stages import all_stages
+
+    fields: dict[str, Any] = {
+        "run": (RunSection, RunSection()),
+        "dataset": (DatasetConfig, DatasetConfig()),
+        "classes": (ClassesSection, ClassesSection()),
+    }
+    for name, stage in all_stages().items():
+        fields[name] = (stage.config_type, stage.config_type())
+    return create_model("RunConfig", __config__=ConfigDict(extra="forbid"), **fields)
+
+
+_MODEL: type[BaseModel] | None = None
+
+
+def config_model() -> type[BaseModel]:
+    global _MODEL
+    if _MODEL is None:
+        _MODEL = _config_model()
+    return _MODEL
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    """Apply ``section.key=value`` overrides (value parsed as TOML, else a string)."""
+    out = json.loads(json.dumps(data))
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not of the form section.key=value", where="--set",
+                              fix="write e.g. --set gbs.preset=fnp")
+        key, value = item.split("=", 1)
+        parts = key.strip().split(".")
+        if len(parts) < 2:
+            raise ConfigError(f"override key {key!r} needs a section", where="--set", fix="write section.key=value")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"{key}: {p} is not a section", where="--set")
+        node[parts[-1]] = _parse_value(value.strip())
+    return out
+
+
+def _format_validation(exc: ValidationError, source: str) -> ConfigError:
+    lines = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"])
+        if err["type"] == "extra_forbidden":
+            lines.append(f"{loc}: unknown key")
+        else:
+            lines.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
+    return ConfigError("invalid configuration:\n    " + "\n    ".join(lines), where=source,
+                       fix="fix or remove the keys above; `labelfactory config --defaults` prints every valid key")
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> BaseModel:
+    """Read a TOML config (or the defaults when ``path`` is None), apply overrides, validate."""
+    data: dict = {}
+    source = "<defaults>"
+    if path is not None:
+        path = Path(path)
+        source = str(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError("config file not found", where=path, fix="pass an existing --config file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"not valid TOML: {exc}", where=path) from None
+    data = apply_overrides(data, overrides or [])
+    try:
+        cfg = config_model().model_validate(data)
+    except ValidationError as exc:
+        raise _format_validation(exc, source) from None
+    cfg.classes.split_obj()  # validates class names early
+    return cfg
+
+
+def config_to_dict(cfg: BaseModel) -> dict:
+    return cfg.model_dump(mode="json")
+
+
+def config_from_dict(data: dict) -> BaseModel:
+    return config_model().model_validate(data)
+
+
+def write_config(cfg: BaseModel, path: str | Path) -> None:
+    """Write the effective config as TOML (None values are omitted, TOML has no null)."""
+
+    def strip_none(obj):
+        if isinstance(obj, dict):
+            return {k: strip_none(v) for k, v in obj.items() if v is not None}
+        if isinstance(obj, list):
+            return [strip_none(v) for v in obj]
+        return obj
+
+    text = tomli_w.dumps(strip_none(config_to_dict(cfg)))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def canonical_hash(obj: Any) -> str:
+    """sha256 of canonical JSON (sorted keys, no whitespace)."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def stage_config_hash(cfg: BaseModel, stage_name: str, uses: tuple[str, ...]) -> str:
+    """Cache-key hash of one stage: its own section plus the global sections it uses."""
+    data = config_to_dict(cfg)
+    return canonical_hash({"stage": data[stage_name], "uses": {u: data[u] for u in uses}})

@@ -1,0 +1,99 @@
+"""Frame <-> ``frames`` row codec (schemas.FRAMES). Sensor data stays on disk, referenced by path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+
+from labelfactory.data.frame import Camera, Frame, GTBoxes
+from labelfactory.geometry.boxes import BOX_COLUMNS
+from labelfactory.schemas import FRAMES
+
+
+def frame_to_row(frame: Frame, num_points: int) -> dict:
+    gt = frame.gt
+    return {
+        "frame_id": frame.frame_id,
+        "scene_id": frame.scene_id,
+        "timestamp": int(frame.timestamp),
+        "dataset": frame.dataset,
+        "lidar_path": str(frame.lidar_path),
+        "lidar_format": frame.lidar_format,
+        "num_points": int(num_points),
+        "lidar2ego": np.asarray(frame.lidar2ego, dtype=np.float64).reshape(-1).tolist(),
+        "ego2global": np.asarray(frame.ego2global, dtype=np.float64).reshape(-1).tolist(),
+        "cameras": [
+            {
+                "name": c.name,
+                "image_path": str(c.image_path),
+                "K": c.K.reshape(-1).tolist(),
+                "lidar2cam": c.lidar2cam.reshape(-1).tolist(),
+                "width": int(c.width),
+                "height": int(c.height),
+            }
+            for c in frame.cameras
+        ],
+        "gt": [
+            {
+                "gt_id": str(gt.ids[i]),
+                "class_name": str(gt.classes[i]),
+                **{col: float(gt.boxes[i, j]) for j, col in enumerate(BOX_COLUMNS)},
+                "num_points": int(gt.num_points[i]),
+                "vx": float(gt.velocity[i, 0]),
+                "vy": float(gt.velocity[i, 1]),
+            }
+            for i in range(len(gt))
+        ],
+    }
+
+
+def frames_table(rows: list[dict]) -> pa.Table:
+    return pa.Table.from_pylist(rows, schema=FRAMES)
+
+
+def frame_from_row(row: dict) -> Frame:
+    """Rebuild a :class:`Frame` from a ``frames`` row (as from ``table.to_pylist()``)."""
+    cams = tuple(
+        Camera(
+            name=c["name"],
+            image_path=c["image_path"],
+            K=np.asarray(c["K"], dtype=np.float64).reshape(3, 3),
+            lidar2cam=np.asarray(c["lidar2cam"], dtype=np.float64).reshape(4, 4),
+            width=int(c["width"]),
+            height=int(c["height"]),
+        )
+        for c in row["cameras"]
+    )
+    g = row["gt"] or []
+    boxes = np.array([[b[c] for c in BOX_COLUMNS] for b in g], dtype=np.float64).reshape(-1, 7)
+    gt = GTBoxes(
+        boxes=boxes,
+        classes=np.array([b["class_name"] for b in g], dtype=object),
+        num_points=np.array([b["num_points"] for b in g], dtype=np.int64),
+        ids=np.array([b["gt_id"] for b in g], dtype=object),
+        velocity=np.array([[b["vx"], b["vy"]] for b in g], dtype=np.float64).reshape(-1, 2),
+    )
+    return Frame(
+        frame_id=row["frame_id"],
+        scene_id=row["scene_id"],
+        timestamp=int(row["timestamp"]),
+        lidar_path=row["lidar_path"],
+        lidar_format=row["lidar_format"],
+        cameras=cams,
+        gt=gt,
+        lidar2ego=np.asarray(row["lidar2ego"], dtype=np.float64).reshape(4, 4),
+        ego2global=np.asarray(row["ego2global"], dtype=np.float64).reshape(4, 4),
+        dataset=row["dataset"],
+    )
+
+
+def gt_table(frames_tbl: pa.Table) -> pa.Table:
+    """Flatten the nested ``gt`` column: one row per GT box with ``frame_id`` (for reports, duckdb)."""
+    rows = []
+    for fid, gts in zip(frames_tbl.column("frame_id").to_pylist(), frames_tbl.column("gt").to_pylist()):
+        for g in gts or []:
+            rows.append({"frame_id": fid, **g})
+    if not rows:
+        fields = [pa.field("frame_id", pa.string())] + list(FRAMES.field("gt").type.value_type)
+        return pa.schema(fields).empty_table()
+    return pa.Table.from_pylist(rows)

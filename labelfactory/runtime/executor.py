@@ -1,0 +1,112 @@
+"""Executors: run shard tasks serially or on a dask.distributed cluster, yielding as they finish.
+
+Tasks are top-level functions of small picklable arguments that write their own shard and return
+a small record dict, so a worker's death never loses finished work: disk is the source of truth and
+futures are released as soon as their record is read.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from typing import Any, Callable, Iterator
+
+from labelfactory.errors import LabelFactoryError
+
+log = logging.getLogger(__name__)
+
+
+class SerialExecutor:
+    """Runs tasks one after another in this process. ``retries`` applies to unexpected errors only:
+    a :class:`LabelFactoryError` (bad input) is deterministic and not retried."""
+
+    name = "serial"
+
+    def __init__(self, retries: int = 0):
+        self.retries = retries
+
+    def run(self, fn: Callable, tasks: list, keys: list[str], resources: dict | None = None) -> Iterator[tuple[Any, Any]]:
+        for task in tasks:
+            for attempt in range(self.retries + 1):
+                try:
+                    yield task, fn(task)
+                    break
+                except LabelFactoryError as exc:
+                    yield task, exc
+                    break
+                except Exception as exc:  # noqa: BLE001 - reported to the caller, never swallowed
+                    if attempt == self.retries:
+                        yield task, exc
+
+    def close(self) -> None:
+        pass
+
+
+class DaskExecutor:
+    """Runs tasks on dask.distributed: an existing scheduler (``address``, or the
+    ``DASK_SCHEDULER_ADDRESS`` env var) or a LocalCluster of ``workers`` processes with one thread each."""
+
+    name = "dask"
+
+    def __init__(self, address: str | None = None, workers: int = 2, retries: int = 1):
+        from distributed import Client, LocalCluster
+
+        address = address or os.environ.get("DASK_SCHEDULER_ADDRESS") or None
+        self.retries = retries
+        self._cluster = None
+        if address:
+            self.client = Client(address, timeout="30s")
+        else:
+            self._cluster = LocalCluster(
+                n_workers=workers,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+            )
+            self.client = Client(self._cluster)
+
+    @property
+    def address(self) -> str:
+        return self.client.scheduler.address
+
+    def _usable_resources(self, resources: dict | None) -> dict | None:
+        """Drop resources no worker advertises, so CPU-only clusters still run GPU-capable stages."""
+        if not resources:
+            return None
+        workers = self.client.scheduler_info().get("workers", {}).values()
+        have = [w.get("resources", {}) for w in workers]
+        if all(any(r.get(k, 0) >= v for r in have) for k, v in resources.items()):
+            return resources
+        log.info("no worker advertises %s; running on any worker", resources)
+        return None
+
+    def run(self, fn: Callable, tasks: list, keys: list[str], resources: dict | None = None) -> Iterator[tuple[Any, Any]]:
+        from distributed import as_completed
+
+        if not tasks:
+            return
+        futures = self.client.map(fn, tasks, key=keys, pure=False, retries=self.retries,
+                                  resources=self._usable_resources(resources))
+        task_of = {f.key: t for f, t in zip(futures, tasks)}
+        for fut in as_completed(futures, raise_errors=False):
+            task = task_of[fut.key]
+            if fut.status == "finished":
+                result = fut.result()
+            else:
+                result = fut.exception()
+            fut.release()
+            yield task, result
+
+    def close(self) -> None:
+        self.client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+
+def make_executor(workers: int = 1, scheduler: str = "", retries: int = 1):
+    """Serial for one worker and no scheduler; dask otherwise."""
+    scheduler = scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS", "")
+    if scheduler or workers > 1:
+        return DaskExecutor(address=scheduler or None, workers=max(workers, 1), retries=retries)
+    return SerialExecutor(retries=retries)

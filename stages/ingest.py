@@ -1,0 +1,53 @@
+"""ingest: build the frame index from a dataset adapter — the root of the DAG.
+
+One row per frame (schemas.FRAMES): ids, sensor file paths, calibration, poses and GT boxes in the
+box convention. Every frame is validated here (points readable and finite, at least one camera,
+images present) so later stages can trust the index.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow as pa
+
+from labelfactory.config import Section
+from labelfactory.data.rows import frame_to_row, frames_table
+from labelfactory.errors import DataError
+from labelfactory.runtime.stage import FrameContext, Stage
+from labelfactory.schemas import FRAMES
+
+
+class IngestConfig(Section):
+    """``require_images``: fail a frame whose camera image file is missing."""
+
+    require_images: bool = True
+    require_cameras: bool = True
+
+
+def run_frame(ctx: FrameContext) -> pa.Table:
+    frame = ctx.frame
+    cfg: IngestConfig = ctx.cfg
+    points = frame.points()  # validates shape and finiteness, names the file
+    if cfg.require_cameras and not frame.cameras:
+        raise DataError("frame has no cameras", where=f"frame {frame.frame_id}",
+                        fix="check the dataset's camera calibration, or set ingest.require_cameras=false")
+    if cfg.require_images:
+        for cam in frame.cameras:
+            if not Path(cam.image_path).is_file():
+                raise DataError(f"image of {cam.name} not found", where=cam.image_path,
+                                fix="copy the camera images, or set ingest.require_images=false")
+    return frames_table([frame_to_row(frame, points.shape[0])])
+
+
+STAGE = Stage(
+    name="ingest",
+    version="1",
+    kind="map",
+    config_type=IngestConfig,
+    inputs=(),
+    schema=FRAMES,
+    run_frame=run_frame,
+    uses=("dataset",),
+    description="frame index from the dataset adapter",
+)
