@@ -1,0 +1,251 @@
+"""Adapter for mmdetection3d v2 nuScenes info files (``*.pkl``, ``metainfo`` + ``data_list``).
+
+Each ``data_list`` entry is one keyframe; the frame id is its sample ``token``. The entry already
+holds everything in the lidar frame:
+
+* ``lidar_points``: ``lidar_path``, ``lidar2ego`` (4x4), ``num_pts_feats``; ``ego2global`` (4x4).
+* ``images[CAM]``: ``img_path``, ``cam2img`` (3x3 K), ``lidar2cam`` (4x4, camera-time ego pose folded in).
+* ``instances``: ``bbox_3d = (x, y, z, l, w, h, yaw)`` in the lidar frame with **z at the box
+  centre** (mmdetection3d's nuScenes converter stores the devkit's ``box.center``; its dataset
+  builds ``LiDARInstance3DBoxes(..., origin=(0.5, 0.5, 0.5))``; the real demo frame confirms it:
+  61/69 point counts match ``num_lidar_pts`` with centre z, 14/69 with bottom z),
+  ``bbox_label_3d`` into ``metainfo.categories`` (-1 = not a detection class), ``num_lidar_pts``,
+  ``velocity`` (vx, vy) in the lidar frame.
+* ``cam_instances[CAM]``: projected 2D boxes ``bbox = (x1, y1, x2, y2)`` with ``bbox_label``.
+
+Relative file names resolve against the .pkl's folder, then against ``samples/<channel>/``
+under it (mmdetection3d's default data prefix). The .pkl is read with :mod:`pickle`, which can
+run code: only point this adapter at info files you trust.
+"""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+
+from labelfactory.classes import to_detection_class
+from labelfactory.data.adapters import (
+    NUSCENES_CAMERAS,
+    check_lidar_file,
+    check_unique,
+    fingerprint_of,
+    read_image_size,
+    select_cameras,
+)
+from labelfactory.data.frame import Camera, Frame, GTBoxes
+from labelfactory.errors import DataError, UnknownClassError
+from labelfactory.geometry.boxes import normalize_yaw
+
+LIDAR_CHANNEL = "LIDAR_TOP"
+
+
+class NuScenesInfoAdapter:
+    """Frames of one mmdetection3d v2 info file. See the module docstring for the format."""
+
+    name = "nuscenes-info"
+
+    def __init__(self, root: str | Path, info_file: str | Path = "", cameras: list[str] | tuple[str, ...] = (),
+                 max_frames: int = 0):
+        self._args = (root, info_file, list(cameras), max_frames)
+        self.root = Path(root).absolute()
+        self.info_path = _find_info_file(self.root, str(info_file))
+        self.base = self.info_path.parent
+        entries, self._label_class = self._read()
+        self._entries = {str(e["token"]): e for e in entries}
+        where = self.info_path
+        ids = check_unique([str(e["token"]) for e in entries], where)
+        order = sorted(zip(entries, ids), key=lambda e: (self._scene_id(e[0]), float(e[0].get("timestamp", 0))))
+        frames = [frame_id for _, frame_id in order]
+        self._frames = frames[:max_frames] if max_frames else frames
+        available = [c for c in NUSCENES_CAMERAS if any(c in e.get("images", {}) for e in entries)]
+        available += sorted({c for e in entries for c in e.get("images", {})} - set(available))
+        self.cameras = select_cameras(available, list(cameras), where)
+
+    def __reduce__(self):  # pickle the arguments, not the info file
+        return (type(self), self._args)
+
+    def _read(self) -> tuple[list[dict], dict[int, str | None]]:
+        try:
+            with open(self.info_path, "rb") as fh:
+                info = pickle.load(fh)
+        except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as exc:
+            raise DataError(f"info file unreadable: {exc}", where=self.info_path,
+                            fix="re-create or re-copy the .pkl") from None
+        if not isinstance(info, dict) or not isinstance(info.get("data_list"), list) or "metainfo" not in info:
+            raise DataError("not an mmdetection3d v2 info file (needs 'metainfo' and 'data_list')", where=self.info_path,
+                            fix="convert old infos with mmdetection3d tools/dataset_converters/update_infos_to_v2.py")
+        if not all(isinstance(e, dict) and e.get("token") for e in info["data_list"]):
+            raise DataError("every data_list entry must be a dict with a sample 'token'", where=self.info_path,
+                            fix="re-create the info file with mmdetection3d >= 1.1")
+        meta = info["metainfo"]
+        categories = meta.get("categories")
+        if categories is None and "classes" in meta:
+            categories = {name: i for i, name in enumerate(meta["classes"])}
+        if not isinstance(categories, dict):
+            raise DataError("metainfo has no 'categories' map", where=self.info_path, fix="re-create the info file")
+        label_class: dict[int, str | None] = {-1: None}
+        for name, label in categories.items():
+            try:
+                label_class[int(label)] = to_detection_class("nuscenes", str(name))
+            except UnknownClassError as exc:
+                raise UnknownClassError(exc.message, where=f"{self.info_path} metainfo.categories", fix=exc.fix) from None
+        return info["data_list"], label_class
+
+    @staticmethod
+    def _scene_id(entry: dict) -> str:
+        """``scene_token`` when the entry has one, else the log name of the lidar file
+        (``<log>__LIDAR_TOP__<timestamp>.pcd.bin``): v2 infos do not store the scene."""
+        if entry.get("scene_token"):
+            return str(entry["scene_token"])
+        name = Path(str(entry.get("lidar_points", {}).get("lidar_path", ""))).name
+        return name.split("__")[0] if "__" in name else ""
+
+    # ---------------------------------------------------------------- protocol
+    def list_frames(self) -> list[str]:
+        return list(self._frames)
+
+    def fingerprint(self, frame_id: str) -> str:
+        entry = self._entry(frame_id)
+        files = [self._resolve(entry.get("lidar_points", {}).get("lidar_path", ""), LIDAR_CHANNEL)]
+        images = entry.get("images", {})
+        files += [self._resolve(images[c].get("img_path", ""), c) for c in self.cameras if c in images]
+        records = {"entry": entry, "cameras": self.cameras, "labels": sorted(self._label_class.items(), key=str)}
+        return fingerprint_of(self.name, records, files)
+
+    def load(self, frame_id: str) -> Frame:
+        entry = self._entry(frame_id)
+        where = f"{self.info_path} (token {frame_id})"
+        try:
+            lidar = entry["lidar_points"]
+            if int(lidar.get("num_pts_feats", 5)) != 5:
+                raise DataError(f"lidar has {lidar['num_pts_feats']} features per point, expected 5", where=where,
+                                fix="use nuScenes .pcd.bin sweeps (x, y, z, intensity, ring)")
+            lidar_path = self._resolve(lidar["lidar_path"], LIDAR_CHANNEL)
+            check_lidar_file(lidar_path, "nuscenes_bin")
+            cameras = tuple(self._camera(entry, name, where) for name in self.cameras)
+            gt = self._gt(entry, frame_id, where)
+            lidar2ego = _matrix(lidar["lidar2ego"], (4, 4), "lidar2ego", where)
+            ego2global = _matrix(entry["ego2global"], (4, 4), "ego2global", where)
+        except KeyError as exc:
+            raise DataError(f"info entry misses field {exc}", where=where,
+                            fix="re-create the info file with mmdetection3d >= 1.1") from None
+        return Frame(
+            frame_id=frame_id,
+            scene_id=self._scene_id(entry),
+            timestamp=int(round(float(entry["timestamp"]) * 1e6)),
+            lidar_path=str(lidar_path),
+            lidar_format="nuscenes_bin",
+            cameras=cameras,
+            gt=gt,
+            lidar2ego=lidar2ego,
+            ego2global=ego2global,
+            dataset=self.name,
+        )
+
+    def annotations_2d(self, frame_id: str) -> list[dict]:
+        """The entry's ``cam_instances`` (projected GT boxes) of the selected cameras with a detection class."""
+        entry = self._entry(frame_id)
+        out = []
+        for cam in self.cameras:
+            for inst in entry.get("cam_instances", {}).get(cam, []):
+                cls = self._class_of(inst.get("bbox_label", -1), f"{self.info_path} (token {frame_id})")
+                if cls is None:
+                    continue
+                x1, y1, x2, y2 = (float(v) for v in inst["bbox"])
+                out.append({"camera": cam, "x1": x1, "y1": y1, "x2": x2, "y2": y2, "class_name": cls})
+        return out
+
+    # ----------------------------------------------------------------- helpers
+    def _entry(self, frame_id: str) -> dict:
+        try:
+            return self._entries[frame_id]
+        except KeyError:
+            raise DataError(f"unknown frame id {frame_id!r}", where=self.info_path,
+                            fix="use an id from list_frames()") from None
+
+    def _resolve(self, name: str, channel: str) -> Path:
+        path = Path(str(name))
+        if path.is_absolute():
+            return path
+        direct = self.base / path
+        if direct.exists():
+            return direct
+        prefixed = self.base / "samples" / channel / path
+        return prefixed if prefixed.exists() else direct
+
+    def _class_of(self, label: object, where: str) -> str | None:
+        try:
+            return self._label_class[int(label)]
+        except (KeyError, TypeError, ValueError):
+            raise DataError(f"label {label!r} is not in metainfo.categories", where=where,
+                            fix="re-create the info file (labels and categories disagree)") from None
+
+    def _camera(self, entry: dict, name: str, where: str) -> Camera:
+        img = entry.get("images", {}).get(name)
+        if not img or not img.get("img_path"):
+            raise DataError(f"entry has no image for camera {name}", where=where,
+                            fix="set dataset.cameras to the cameras every entry has")
+        image = self._resolve(img["img_path"], name)
+        width, height = read_image_size(image)
+        K = _matrix(img["cam2img"], None, f"{name} cam2img", where)[:3, :3]
+        return Camera(name, str(image), K, _matrix(img["lidar2cam"], (4, 4), f"{name} lidar2cam", where), width, height)
+
+    def _gt(self, entry: dict, frame_id: str, where: str) -> GTBoxes:
+        keep = [(k, inst) for k, inst in enumerate(entry.get("instances", []))
+                if self._class_of(inst.get("bbox_label_3d", -1), where) is not None]
+        if not keep:
+            return GTBoxes.empty()
+        boxes = np.array([inst["bbox_3d"] for _, inst in keep], dtype=np.float64)
+        if boxes.ndim != 2 or boxes.shape[1] < 7:
+            raise DataError(f"bbox_3d must have 7 values, got shape {boxes.shape}", where=where,
+                            fix="re-create the info file")
+        boxes = boxes[:, :7].copy()
+        bad = ~np.all(np.isfinite(boxes), axis=1) | ~np.all(boxes[:, 3:6] > 0, axis=1)
+        if bad.any():
+            raise DataError(f"instances {[keep[i][0] for i in np.flatnonzero(bad)[:5]]} have non-finite values or "
+                            "non-positive sizes", where=where, fix="fix or remove these instances")
+        boxes[:, 6] = normalize_yaw(boxes[:, 6])
+        velocity = np.array([_velocity(inst.get("velocity")) for _, inst in keep])
+        return GTBoxes(
+            boxes=boxes,
+            classes=np.array([self._label_class[int(inst["bbox_label_3d"])] for _, inst in keep], dtype=object),
+            num_points=np.array([int(inst["num_lidar_pts"]) for _, inst in keep], dtype=np.int64),
+            ids=np.array([f"{frame_id}:{k}" for k, _ in keep], dtype=object),
+            velocity=velocity,
+        )
+
+
+def _find_info_file(root: Path, info_file: str) -> Path:
+    """``info_file`` (absolute, relative to ``root``, or relative to the cwd) or the single ``*.pkl`` under ``root``."""
+    if info_file:
+        path = Path(info_file)
+        for candidate in ([path] if path.is_absolute() else [root / path, path]):
+            if candidate.is_file():
+                return candidate.absolute()
+        raise DataError("info file not found", where=root / path, fix="set dataset.info_file to an existing .pkl")
+    pkls = sorted(root.glob("*.pkl")) if root.is_dir() else []
+    if len(pkls) != 1:
+        raise DataError(f"expected exactly one *.pkl info file, found {[p.name for p in pkls]}", where=root,
+                        fix="set dataset.info_file to the info .pkl to read")
+    return pkls[0]
+
+
+def _velocity(value: object) -> np.ndarray:
+    """(vx, vy) of an instance; NaN when the info has none."""
+    v = np.full(2, np.nan) if value is None else np.asarray(value, dtype=np.float64).reshape(-1)
+    return v[:2] if v.size >= 2 else np.full(2, np.nan)
+
+
+def _matrix(value: object, shape: tuple[int, int] | None, what: str, where: str) -> np.ndarray:
+    """A finite float matrix of ``shape`` (or any square 3x3/4x4 when None)."""
+    try:
+        m = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        m = np.zeros(0)
+    ok = m.shape == shape if shape else m.ndim == 2 and m.shape[0] == m.shape[1] and m.shape[0] in (3, 4)
+    if not ok or not np.all(np.isfinite(m)):
+        raise DataError(f"{what} must be a finite {shape or '3x3/4x4'} matrix, got shape {m.shape}", where=where,
+                        fix="re-create the info file")
+    return m

@@ -1,0 +1,1 @@
+"""Dataset adapter tests on real frames (tests/fixtures/real)."""
