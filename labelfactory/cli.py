@@ -138,7 +138,7 @@ def inspect(path: Annotated[Path, typer.Argument(help="a shard (.parquet) or a s
     """Print a shard's schema, metadata, row groups, row count and first rows."""
     from labelfactory.store.inspect import describe
 
-    console.print(describe(path, rows), highlight=False, markup=False)
+    typer.echo(describe(path, rows))
 
 
 @app.command()
@@ -178,7 +178,47 @@ def show_config(config: ConfigOpt = None, set_: SetOpt = None):
             return {k: strip_none(v) for k, v in o.items() if v is not None}
         return o
 
-    console.print(tomli_w.dumps(strip_none(config_to_dict(cfg))), highlight=False, markup=False)
+    typer.echo(tomli_w.dumps(strip_none(config_to_dict(cfg))))
+
+
+report_app = typer.Typer(no_args_is_help=True, help="Quality reports (Markdown + JSON + PNG) of a run's labels.")
+app.add_typer(report_app, name="report")
+
+
+@report_app.command("proposals")
+@handle_errors
+def report_proposals(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    stage: Annotated[str, typer.Option("--stage", help="proposal/label stage to score: gbs, discovery, refine, fuse")] = "gbs",
+    out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/STAGE)")] = None,
+):
+    """Precision, recall, AP (centre distance and 3D IoU), errors and AR of proposals vs full GT."""
+    from labelfactory.report.run import report_stage
+
+    cfg = _load(config, set_)
+    paths = report_stage(cfg, stage, out)
+    console.print(f"report: {paths['markdown']}")
+
+
+@app.command()
+@handle_errors
+def viz(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    stage: Annotated[Optional[str], typer.Option("--stage", help="labels to draw (gbs, fuse, ...); none: GT only")] = "gbs",
+    frame: Annotated[Optional[list[str]], typer.Option("--frame", help="frame id (repeatable)")] = None,
+    frames: Annotated[int, typer.Option("--frames", help="render the first N frames into one folder")] = 4,
+    out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/viz)")] = None,
+    cameras: Annotated[bool, typer.Option("--cameras/--no-cameras", help="also render camera PNGs")] = True,
+):
+    """BEV and per-camera PNGs: GT in green, labels coloured by source."""
+    from labelfactory.report.run import render_run
+
+    cfg = _load(config, set_)
+    out = out or Path(cfg.run.dir) / "viz"
+    paths = render_run(cfg, stage or None, out, frames=frame, count=frames, cameras=cameras)
+    console.print(f"wrote {len(paths)} PNG(s) to {out}")
 
 
 def _stage_command(name: str, description: str):

@@ -109,6 +109,19 @@ PROPOSALS = pa.schema(
     ]
 )
 
+#: match: one row per (seen-class GT, 2D detection) pair found by the Hungarian assignment.
+MATCHES = pa.schema(
+    [
+        *FRAME_KEY,
+        field("gt_id", pa.string(), "matched seen-class GT box id"),
+        field("det_id", pa.string(), "matched 2D detection id"),
+        field("proposal_id", pa.string(), "GBS proposal lifted from that detection ('' if none)", nullable=True),
+        field("camera", pa.string(), "camera the pair was matched in"),
+        field("class_name", pa.string(), "class shared by GT and detection"),
+        field("iou", _FLOAT, "2D IoU of the projected GT rect and the detection box"),
+    ]
+)
+
 #: Generic labelled boxes (label pool, predictions): one row per box.
 LABELS = pa.schema(
     [
@@ -141,6 +154,7 @@ SCHEMAS: dict[str, pa.Schema] = {
     "frames": FRAMES,
     "detections_2d": DETECTIONS_2D,
     "proposals": PROPOSALS,
+    "matches": MATCHES,
     "labels": LABELS,
     "failures": FAILURES,
 }

@@ -319,6 +319,7 @@ class Runner:
         todo = [p for p in plans if not p.fresh]
         stage_dir = self.stage_dir(stage.name)
         stage_dir.mkdir(parents=True, exist_ok=True)
+        self._remove_stale_temps(stage_dir)
         if stage.kind == "fit":
             if todo:
                 self._run_fit(stage, todo[0])
@@ -352,6 +353,15 @@ class Runner:
         self._prune(stage, plans)
         self.progress.summary(result)
         return result
+
+    @staticmethod
+    def _remove_stale_temps(stage_dir: Path) -> None:
+        """Temp files of a killed earlier run (we hold the run lock, so none is in use)."""
+        for tmp in [*stage_dir.glob(".*.tmp-*"), *(stage_dir / "_manifest").glob(".*.tmp-*")]:
+            if tmp.is_dir():
+                remove_tree(tmp)
+            else:
+                tmp.unlink(missing_ok=True)
 
     def _artifacts(self, stage: Stage) -> dict[str, str]:
         return {n: str(self.stage_dir(n) / FIT_SHARD) for n in stage.inputs if self.stages[n].kind == "fit"}

@@ -1,0 +1,85 @@
+"""Reports and renders over a run directory: the glue behind ``labelfactory report`` / ``viz``.
+
+Reads the run's artifacts (ingest frames + GT, a proposal or label stage, the detect2d backend
+name) and hands plain tables to :mod:`labelfactory.report` and :mod:`labelfactory.viz`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from labelfactory.data.rows import frame_from_row, gt_table
+from labelfactory.errors import StageError
+from labelfactory.eval.config import CVPR_2019_CLASS_RANGE
+from labelfactory.store.shards import read_stage
+
+
+def _stage_table(run_dir: Path, stage: str) -> pa.Table:
+    path = run_dir / stage
+    if not path.is_dir():
+        raise StageError(f"stage {stage} has no output in this run", where=path,
+                         fix=f"run it first: labelfactory run --until {stage}")
+    return read_stage(path)
+
+
+def detector_name(run_dir: Path) -> str:
+    """The detect2d backend of a run ('simulated', 'hf:<model>', ...), or 'not stated'."""
+    try:
+        dets = read_stage(run_dir / "detect2d", columns=["detector"])
+    except Exception:  # noqa: BLE001 - no detect2d output: nothing to state
+        return "not stated"
+    names = sorted(set(dets.column("detector").to_pylist()))
+    return ", ".join(names) if names else "not stated"
+
+
+def report_stage(config, stage: str, out_dir: Path | None = None, title: str | None = None,
+                 frames: list[str] | None = None, embed_frames: int = 2) -> dict[str, Path]:
+    """Proposal-quality report of ``stage`` (gbs, discovery, fuse, refine, ...) against full GT."""
+    from labelfactory.report import print_report, proposal_report, write_report
+    from labelfactory.viz import render_frame
+
+    run_dir = Path(config.run.dir)
+    frames_tbl = _stage_table(run_dir, "ingest")
+    labels = _stage_table(run_dir, stage)
+    if "source" in labels.column_names and stage in ("fuse",):
+        labels = labels.filter(pc.not_equal(labels["source"], "gt"))  # score pseudo labels, not the GT copy
+    frame_ids = frames or frames_tbl.column("frame_id").to_pylist()
+    detector = detector_name(run_dir)
+    notes = [f"stage: {stage}", f"run: {run_dir}", f"split: {config.classes.split}"]
+    if "simulated" in detector:
+        notes.append("2D detections: SIMULATED (projected GT with a noise model, not a real detector)")
+    report = proposal_report(gt_table(frames_tbl), labels, config.classes.split_obj(), frames=frame_ids,
+                             class_range=dict(CVPR_2019_CLASS_RANGE), detector=detector)
+    out_dir = Path(out_dir or run_dir / "reports" / stage)
+    rows = {r["frame_id"]: r for r in frames_tbl.to_pylist()}
+    points = lidar2ego = None
+    embed: list[Path] = []
+    if report.example is not None and report.example.frame_id in rows:
+        ex = frame_from_row(rows[report.example.frame_id])
+        points, lidar2ego = ex.points(), ex.lidar2ego
+    for fid in frame_ids[:embed_frames]:
+        embed += render_frame(frame_from_row(rows[fid]), labels, out_dir / "_render", camera_scale=0.5)[:2]
+    paths = write_report(report, out_dir, title or f"{stage} proposals vs GT", notes, detector=detector,
+                         points=points, lidar2ego=lidar2ego, embed=embed)
+    print_report(report, title or f"{stage} proposals vs GT", notes)
+    return paths
+
+
+def render_run(config, stage: str | None, out_dir: Path, frames: list[str] | None = None, count: int = 4,
+               cameras: bool = True) -> list[Path]:
+    """BEV + camera PNGs of some frames of a run, labels from ``stage`` (None: GT only)."""
+    from labelfactory.viz import render_frames
+
+    run_dir = Path(config.run.dir)
+    frames_tbl = _stage_table(run_dir, "ingest")
+    labels = _stage_table(run_dir, stage) if stage else None
+    rows = frames_tbl.to_pylist()
+    chosen = [r for r in rows if r["frame_id"] in frames] if frames else rows[:count]
+    if frames and len(chosen) != len(set(frames)):
+        missing = sorted(set(frames) - {r["frame_id"] for r in chosen})
+        raise StageError(f"frames not in this run: {missing[:5]}", where=run_dir / "ingest",
+                         fix="use frame ids from `labelfactory inspect runs/<name>/ingest`")
+    return render_frames((frame_from_row(r) for r in chosen), labels, out_dir, cameras=cameras)
