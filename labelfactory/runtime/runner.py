@@ -166,6 +166,20 @@ class Runner:
             plans.append(ShardPlan(name, frames, key, fresh, reason))
         return plans
 
+    def _external_fingerprint(self, stage: Stage) -> str:
+        """Fingerprint of the files a stage's config points at (sizes, mtimes, names; cached per run)."""
+        cache = self.__dict__.setdefault("_external_cache", {})
+        if stage.name not in cache:
+            entries = []
+            for item in stage.external_inputs(getattr(self.config, stage.name)):
+                path = Path(item)
+                files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+                for f in files:
+                    st = f.stat() if f.exists() else None
+                    entries.append([str(f), st.st_size if st else -1, st.st_mtime_ns if st else -1])
+            cache[stage.name] = canonical_hash(entries)
+        return cache[stage.name]
+
     def _fit_fingerprint(self, name: str) -> str | None:
         rec = read_record(self.stage_dir(name), FIT_SHARD)
         return rec.sha256 if rec is not None else None
@@ -206,6 +220,8 @@ class Runner:
                 out.append(ShardPlan(ip.shard, ip.frames, None, False, "upstream not ready"))
                 continue
             frames = [f for f in ing_rec.frames if f not in excluded]
+            if stage.external_inputs is not None:
+                inputs["external"] = self._external_fingerprint(stage)
             key = ShardKey(stage.version, cfg_hash, inputs)
             fresh, reason = record_is_fresh(self.stage_dir(stage.name), read_record(self.stage_dir(stage.name), ip.shard), key, frames)
             out.append(ShardPlan(ip.shard, frames, key, fresh, reason, files, list(excluded.values())))

@@ -75,7 +75,9 @@ class Stage:
     ``uses``: global config sections folded into this stage's cache key (e.g. ``classes``).
     ``resources``: dask worker resources the stage's tasks need (e.g. ``{"GPU": 1}``).
     ``shard_metadata(cfg)``: extra key/values stored in each shard's schema metadata (e.g.
-    ``simulated: true`` for simulated detections).
+    ``simulated: true`` for simulated detections). ``external_inputs(cfg)``: files or folders
+    outside the run that the config points at (imported detections, model weights); their
+    content fingerprints join the cache key, so replacing a file under the same path recomputes.
     """
 
     name: str
@@ -90,6 +92,7 @@ class Stage:
     uses: tuple[str, ...] = ("classes",)
     resources: dict[str, float] = field(default_factory=dict)
     shard_metadata: Callable[[BaseModel], dict[str, str]] | None = None
+    external_inputs: Callable[[BaseModel], list[str]] | None = None
     description: str = ""
 
     def __post_init__(self) -> None:

@@ -13,6 +13,7 @@ import pytest
 
 from labelfactory.store.manifest import read_records
 from labelfactory.store.shards import read_stage
+from tests.tables import tables_equal
 
 
 def _cmd(cfg_path: Path, *extra: str) -> list[str]:
@@ -59,5 +60,5 @@ def test_sigkill_mid_stage_then_resume_matches_uninterrupted(tiny_dataset, tmp_p
     assert f"{done} reused, {total - done} computed" in out.stderr
     resumed = read_stage(tmp_path / "killed" / stage)
     drop = [c for c in resumed.column_names if c.endswith("_path")]
-    assert resumed.drop_columns(drop).equals(reference.drop_columns(drop))
+    assert tables_equal(resumed, reference, drop=tuple(drop))
     assert not [p for p in stage_dir.rglob(".*") if p.name != ".lock"], "no temp files may survive"

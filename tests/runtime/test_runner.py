@@ -13,6 +13,7 @@ from labelfactory.errors import PartialRunError, StageError
 from labelfactory.runtime.runner import Runner
 from labelfactory.stages import all_stages
 from labelfactory.store.shards import read_stage
+from tests.tables import tables_equal
 
 MAP_STAGES_FOR_TESTS = [n for n, s in all_stages().items() if s.kind == "map"]
 
@@ -53,7 +54,7 @@ def test_corrupt_or_changed_shard_is_recomputed(make_config, tmp_path):
     files[2].write_bytes(files[2].read_bytes()[:100])  # truncated
     res = _run(cfg, until="ingest")
     assert res["ingest"].computed == 2 and res["ingest"].reused == 1
-    assert read_stage(d).equals(before)
+    assert tables_equal(read_stage(d), before)
 
 
 def test_force_recomputes(make_config):
@@ -85,17 +86,26 @@ def _perturb(value, annotation):
     if isinstance(value, str):
         return value + "_changed"
     if isinstance(value, (list, tuple)):
+        return [*value, value[-1]] if value and isinstance(value[-1], (int, float, str)) else None
+    if isinstance(value, dict) and value:
+        k = sorted(value)[0]
+        return {**value, k: _perturb(value[k], type(value[k]))} if _perturb(value[k], type(value[k])) is not None else None
+    if value is None:
         return None
     return None
 
 
-def _fields(stage_name):
-    stage = all_stages()[stage_name]
-    for name, info in stage.config_type.model_fields.items():
-        yield stage_name, name, info
+def _leaf_fields(model_type: type[BaseModel], prefix: tuple[str, ...] = ()):
+    """Dotted paths of every leaf field, descending into nested sections."""
+    for name, info in model_type.model_fields.items():
+        ann = info.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            yield from _leaf_fields(ann, prefix + (name,))
+        else:
+            yield prefix + (name,), info
 
 
-ALL_FIELDS = [f for s in all_stages() for f in _fields(s)]
+ALL_FIELDS = [(s, path, info) for s, st in all_stages().items() for path, info in _leaf_fields(st.config_type)]
 
 
 @pytest.fixture(scope="module")
@@ -111,26 +121,31 @@ def full_run(tiny_dataset, tmp_path_factory):
     return base
 
 
-@pytest.mark.parametrize("stage_name,field_name,info", ALL_FIELDS, ids=[f"{s}.{f}" for s, f, _ in ALL_FIELDS])
-def test_config_field_invalidates_stage_and_downstream_only(full_run, stage_name, field_name, info):
+def _replace(model: BaseModel, path: tuple[str, ...], value) -> BaseModel:
+    if len(path) == 1:
+        return model.model_copy(update={path[0]: value})
+    return model.model_copy(update={path[0]: _replace(getattr(model, path[0]), path[1:], value)})
+
+
+@pytest.mark.parametrize("stage_name,path,info", ALL_FIELDS, ids=[f"{s}.{'.'.join(p)}" for s, p, _ in ALL_FIELDS])
+def test_config_field_invalidates_stage_and_downstream_only(full_run, stage_name, path, info):
     from labelfactory.config import load_config
 
     cfg = load_config(None, full_run)
-    current = getattr(getattr(cfg, stage_name), field_name)
-    if isinstance(current, BaseModel):
-        pytest.skip("nested section: its own fields are covered by the stage's nested tests")
+    current = getattr(cfg, stage_name)
+    for p in path:
+        current = getattr(current, p)
     new = _perturb(current, info.annotation)
     if new is None:
         pytest.skip(f"no generic perturbation for {info.annotation}")
     changed = cfg.model_copy(deep=True)
-    section = getattr(changed, stage_name).model_copy(update={field_name: new})
-    setattr(changed, stage_name, section)
+    setattr(changed, stage_name, _replace(getattr(changed, stage_name), path, new))
     runner = Runner(changed)
     plans = runner.plan()
     affected = {stage_name, *runner.downstream(stage_name)}
     for name, ps in plans.items():
         fresh = all(p.fresh for p in ps)
-        assert fresh == (name not in affected), f"{stage_name}.{field_name} -> {name} fresh={fresh}"
+        assert fresh == (name not in affected), f"{stage_name}.{'.'.join(path)} -> {name} fresh={fresh}"
 
 
 def test_on_error_skip_records_bad_frame_and_continues(make_config, tmp_path, tiny_dataset):
@@ -163,5 +178,4 @@ def test_local_cluster_gives_same_rows_as_serial(make_config, tmp_path):
     for stage in MAP_STAGES_FOR_TESTS:
         a, b = _rows(tmp_path / "serial", stage), _rows(tmp_path / "dask", stage)
         assert a.num_rows == b.num_rows
-        assert a.drop_columns([c for c in a.column_names if c.endswith("_path")]).equals(
-            b.drop_columns([c for c in b.column_names if c.endswith("_path")])), stage
+        assert tables_equal(a, b, drop=tuple(c for c in a.column_names if c.endswith("_path"))), stage

@@ -1,0 +1,18 @@
+"""2D detection backends of the ``detect2d`` stage.
+
+* :mod:`~labelfactory.detectors.hf`: OWLv2 / OWL-ViT / Grounding DINO through transformers,
+  from a local checkpoint folder (optional extra ``labelfactory[detectors]``).
+* :mod:`~labelfactory.detectors.file`: detections made elsewhere (COCO JSON, Parquet, SAM3;
+  readers in :mod:`~labelfactory.detectors.formats`).
+* :mod:`~labelfactory.detectors.simulated`: projected GT with an explicit noise model, tagged
+  ``simulated``.
+* :mod:`~labelfactory.detectors.dataset`: the dataset's own 2D annotations (score 1.0).
+
+Every backend implements :class:`~labelfactory.detectors.base.Detector2D` and returns a
+:class:`~labelfactory.detectors.base.Detections2D`; :func:`~labelfactory.detectors.base.finalize`
+applies clipping, the score floor, per camera and class NMS and the row order.
+"""
+
+from labelfactory.detectors.base import Detections2D, Detector2D, finalize, stable_hash64
+
+__all__ = ["Detections2D", "Detector2D", "finalize", "stable_hash64"]
