@@ -201,6 +201,22 @@ def report_proposals(
     console.print(f"report: {paths['markdown']}")
 
 
+@app.command("eval")
+@handle_errors
+def eval_cmd(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    stage: Annotated[str, typer.Option("--stage", help="stage whose boxes are scored (student_infer, fuse, gbs, ...)")] = "fuse",
+    out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/eval_STAGE)")] = None,
+):
+    """nuScenes mAP / NDS (devkit-exact), AP on seen and unseen classes, per-class table."""
+    from labelfactory.eval.run import eval_stage
+
+    cfg = _load(config, set_)
+    _, paths = eval_stage(cfg, stage, out)
+    console.print(paths["markdown"].read_text(), highlight=False, markup=False)
+
+
 @app.command()
 @handle_errors
 def viz(

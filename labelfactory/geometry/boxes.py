@@ -141,17 +141,27 @@ def points_in_boxes(points: np.ndarray, boxes: np.ndarray, margin: float = 0.0) 
 
 
 def count_points_in_boxes(points: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """Number of points inside each box, (N,) int64, with a BEV pre-filter for speed."""
+    """Number of points inside each box (as :func:`points_in_boxes`), (N,) int64.
+
+    Points are sorted by x once; each box only tests the points in its x-window (binary search),
+    so the cost is O(P log P + sum of window sizes) rather than O(N * P).
+    """
     pts = np.asarray(points, dtype=np.float64)
     b = as_boxes(boxes)
     counts = np.zeros(b.shape[0], dtype=np.int64)
     if b.shape[0] == 0 or pts.shape[0] == 0:
         return counts
-    radius = 0.5 * np.hypot(b[:, 3], b[:, 4]) + margin
-    for i in range(b.shape[0]):
-        near = (np.abs(pts[:, 0] - b[i, 0]) <= radius[i]) & (np.abs(pts[:, 1] - b[i, 1]) <= radius[i])
-        if near.any():
-            counts[i] = int(points_in_boxes(pts[near], b[i : i + 1], margin)[0].sum())
+    # Half-diagonal of the margin-grown footprint bounds |dx|, |dy| of every point inside it.
+    radius = np.hypot(np.abs(b[:, 3] / 2.0 + margin), np.abs(b[:, 4] / 2.0 + margin))
+    by_x = np.argsort(pts[:, 0], kind="stable")
+    xs = pts[by_x, 0]
+    lo = np.searchsorted(xs, b[:, 0] - radius, side="left")
+    hi = np.searchsorted(xs, b[:, 0] + radius, side="right")
+    for i in np.flatnonzero(hi > lo):
+        cand = pts[by_x[lo[i] : hi[i]]]
+        cand = cand[np.abs(cand[:, 1] - b[i, 1]) <= radius[i]]
+        if cand.shape[0]:
+            counts[i] = int(points_in_boxes(cand, b[i : i + 1], margin)[0].sum())
     return counts
 
 

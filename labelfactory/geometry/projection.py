@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from labelfactory.errors import ConfigError
 from labelfactory.geometry.boxes import box_corners, transform_points
+from labelfactory.geometry.iou import clip_polygons
 
 MIN_DEPTH = 0.1  # metres; points closer than this to the image plane count as behind it
 
@@ -48,16 +50,17 @@ def unproject(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, lidar2cam: np.nd
     return transform_points(cam, cam2lidar)
 
 
-def _clip_segment_near(a: np.ndarray, b: np.ndarray, min_depth: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """Clip a camera-frame segment to ``z >= min_depth``; None when fully behind."""
-    za, zb = a[2], b[2]
-    if za < min_depth and zb < min_depth:
-        return None
-    if za >= min_depth and zb >= min_depth:
-        return a, b
-    t = (min_depth - za) / (zb - za)
-    p = a + t * (b - a)
-    return (p, b) if za < min_depth else (a, p)
+# The six faces of a box as corner indices (order of ``box_corners``), each a boundary loop.
+_BOX_FACES = np.array(
+    [
+        [0, 1, 2, 3],  # bottom
+        [4, 5, 6, 7],  # top
+        [0, 1, 5, 4],  # front (+l/2)
+        [2, 3, 7, 6],  # back
+        [1, 2, 6, 5],  # left (+w/2)
+        [3, 0, 4, 7],  # right
+    ]
+)
 
 
 def box_to_image_rect(
@@ -70,13 +73,18 @@ def box_to_image_rect(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Image-clipped enclosing 2D rectangle of projected 3D boxes.
 
-    Edges crossing the near plane are clipped at ``z = min_depth`` before projection, so boxes
-    partly behind the camera give the rectangle of their visible part. Returns ``rects`` (N, 4)
-    ``(x1, y1, x2, y2)`` pixels clipped to the image and ``valid`` (N,) bool: False when the box is
-    entirely behind the camera or its rectangle has zero area inside the image.
+    The rectangle is the bounding box of the part of the box's silhouette that falls inside the
+    image (nuScenes devkit ``post_process_coords`` semantics), computed exactly: each face is
+    clipped to the near plane ``z >= min_depth`` in the camera frame, projected, and clipped to the
+    image ``[0, width] x [0, height]`` (Sutherland–Hodgman, vectorised over boxes and faces).
+    Boxes partly behind the camera therefore give the rectangle of their visible part. ``boxes``
+    (N, 7) lidar frame. Returns ``rects`` (N, 4) ``(x1, y1, x2, y2)`` pixels and ``valid`` (N,)
+    bool: False (with a zero rect) when the box is entirely behind the camera or its silhouette has
+    zero area inside the image.
     """
-    from labelfactory.geometry.boxes import BOX_EDGES
-
+    if not min_depth > 0:
+        raise ConfigError(f"min_depth must be > 0 metres, got {min_depth!r}", where="min_depth",
+                          fix="use a small positive near-plane distance such as MIN_DEPTH = 0.1")
     corners = box_corners(boxes)  # (N, 8, 3)
     n = corners.shape[0]
     rects = np.zeros((n, 4))
@@ -84,28 +92,23 @@ def box_to_image_rect(
     if n == 0:
         return rects, valid
     cam = transform_points(corners.reshape(-1, 3), lidar2cam).reshape(n, 8, 3)
-    K = np.asarray(K, dtype=np.float64)
-    all_front = np.all(cam[:, :, 2] >= min_depth, axis=1)
-    # Fast path: boxes fully in front project their 8 corners directly.
-    if all_front.any():
-        c = cam[all_front]
-        uvw = c @ K.T
-        uv = uvw[..., :2] / uvw[..., 2:3]
-        rects[all_front] = np.concatenate([uv.min(axis=1), uv.max(axis=1)], axis=1)
-        valid[all_front] = True
-    for i in np.flatnonzero(~all_front):
-        pts = [cam[i, k] for k in range(8) if cam[i, k, 2] >= min_depth]
-        for a, b in BOX_EDGES:
-            seg = _clip_segment_near(cam[i, a], cam[i, b], min_depth)
-            if seg is not None:
-                pts.extend(seg)
-        if not pts:
-            continue
-        p = np.asarray(pts) @ K.T
-        uv = p[:, :2] / p[:, 2:3]
-        rects[i] = [*uv.min(axis=0), *uv.max(axis=0)]
-        valid[i] = True
-    rects[:, [0, 2]] = np.clip(rects[:, [0, 2]], 0, width)
-    rects[:, [1, 3]] = np.clip(rects[:, [1, 3]], 0, height)
-    valid &= (rects[:, 2] > rects[:, 0]) & (rects[:, 3] > rects[:, 1])
+    faces = cam[:, _BOX_FACES].reshape(n * 6, 4, 3)
+    count = np.full(n * 6, 4)
+    faces, count = clip_polygons(faces, count, axis=2, limit=-min_depth, sign=-1.0)  # z >= min_depth
+    slot_valid = np.arange(faces.shape[1]) < count[:, None]
+    uvw = faces @ np.asarray(K, dtype=np.float64).T
+    w = np.where(slot_valid, uvw[..., 2], 1.0)
+    uv = np.where(slot_valid[..., None], uvw[..., :2] / w[..., None], 0.0)
+    for axis, limit, sign in ((0, width, 1.0), (0, 0.0, -1.0), (1, height, 1.0), (1, 0.0, -1.0)):
+        uv, count = clip_polygons(uv, count, axis, limit, sign)
+    slots = 6 * uv.shape[1]
+    slot_valid = (np.arange(uv.shape[1]) < count[:, None]).reshape(n, slots)
+    uv = uv.reshape(n, slots, 2)
+    seen = slot_valid.any(axis=1)
+    if seen.any():
+        lo = np.where(slot_valid[seen, :, None], uv[seen], np.inf).min(axis=1)
+        hi = np.where(slot_valid[seen, :, None], uv[seen], -np.inf).max(axis=1)
+        rects[seen] = np.concatenate([lo, hi], axis=1)
+    valid = seen & (rects[:, 2] > rects[:, 0]) & (rects[:, 3] > rects[:, 1])
+    rects[~valid] = 0.0
     return rects, valid
