@@ -1,0 +1,327 @@
+"""Model inputs: :class:`~labelfactory.data.frame.Frame` objects + boxes -> per-frame samples -> a batch.
+
+* Images are read as RGB, resized to the model's input size and normalised with ImageNet statistics;
+  intrinsics are rescaled to the resized image under the OpenCV pixel-centre convention
+  (``u' + 0.5 = s (u + 0.5)``).
+* Points become ``(x, y, z, intensity)`` float32 with intensity in [0, 1], cropped to the model grid's
+  x/y/z range, and subsampled to ``max_points`` with a generator seeded by the frame id (reproducible).
+* Boxes are ``(N, 7)`` in the box convention with detection-class names
+  (:data:`labelfactory.classes.CLASS_INDEX`); bad values raise :class:`~labelfactory.errors.DataError`
+  naming the frame.
+
+A :class:`Batch` pads cameras to the largest count of the batch (``camera_valid`` marks real ones)
+and concatenates points with a ``point_batch`` frame index; boxes stay per-frame lists.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from labelfactory.classes import CLASS_INDEX, check_class
+from labelfactory.data.frame import Camera, Frame
+from labelfactory.errors import DataError
+from labelfactory.models.config import StudentConfig, TeacherConfig
+from labelfactory.models.grid import BEVGrid
+from labelfactory.models.hpd import HeatmapProposals
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+#: Factor that maps each LiDAR format's intensity to [0, 1].
+INTENSITY_SCALE: dict[str, float] = {"nuscenes_bin": 1.0 / 255.0, "kitti_bin": 1.0}
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """What a model reads from a frame. ``image_size`` (W, H) or None for no images; ``cameras``
+    restricts to named cameras (None = all, in frame order)."""
+
+    grid: BEVGrid
+    image_size: tuple[int, int] | None = None
+    load_points: bool = False
+    max_points: int = 60_000
+    cameras: tuple[str, ...] | None = None
+
+    @classmethod
+    def for_teacher(cls, cfg: TeacherConfig, cameras: tuple[str, ...] | None = None) -> "InputSpec":
+        return cls(cfg.grid, (cfg.image_width, cfg.image_height), cfg.lidar, cfg.max_points, cameras)
+
+    @classmethod
+    def for_student(cls, cfg: StudentConfig) -> "InputSpec":
+        return cls(cfg.grid, None, True, cfg.max_points)
+
+
+@dataclass
+class LocalQueries:
+    """Teacher local-stream inputs of one frame: GBS ``boxes`` (M, 7) with class indices ``labels`` (M,),
+    and for training the matched seen GT: ``target_boxes`` (M, 7), ``target_labels`` (M,) (-1 where
+    unmatched) and ``matched`` (M,) bool."""
+
+    boxes: np.ndarray
+    labels: np.ndarray
+    target_boxes: np.ndarray
+    target_labels: np.ndarray
+    matched: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.boxes.shape[0])
+
+
+@dataclass
+class FrameSample:
+    """One frame's model inputs (numpy). Images (N, 3, H, W) float32 normalised, ``intrinsics`` (N, 3, 3)
+    of the resized images, ``lidar2cam`` (N, 4, 4); ``points`` (P, 4); target ``boxes`` (G, 7),
+    ``labels`` (G,), ``velocity`` (G, 2) m/s (NaN unknown)."""
+
+    frame_id: str
+    images: np.ndarray | None = None
+    intrinsics: np.ndarray | None = None
+    lidar2cam: np.ndarray | None = None
+    points: np.ndarray | None = None
+    boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    labels: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    local: LocalQueries | None = None
+    teacher_proposals: HeatmapProposals | None = None
+
+
+@dataclass
+class Batch:
+    """A collated batch of ``B`` frames (see module docstring for layouts)."""
+
+    frame_ids: list[str]
+    images: torch.Tensor | None  # (B, N, 3, H, W)
+    intrinsics: torch.Tensor | None  # (B, N, 3, 3)
+    lidar2cam: torch.Tensor | None  # (B, N, 4, 4)
+    camera_valid: torch.Tensor | None  # (B, N) bool
+    points: torch.Tensor | None  # (P, 4)
+    point_batch: torch.Tensor | None  # (P,) int64
+    boxes: list[np.ndarray]
+    labels: list[np.ndarray]
+    velocity: list[np.ndarray]
+    local: list[LocalQueries | None]
+    teacher_proposals: list[HeatmapProposals] | None
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(W, H) of the model's input images."""
+        if self.images is None:
+            raise ValueError("batch has no images")
+        return int(self.images.shape[-1]), int(self.images.shape[-2])
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def encode_labels(class_names: Sequence[str], where: str) -> np.ndarray:
+    """Detection-class names -> indices into :data:`CLASSES`, (N,) int64; unknown names raise."""
+    return np.asarray([CLASS_INDEX[check_class(str(n), where=where)] for n in class_names], dtype=np.int64)
+
+
+def check_boxes(boxes: np.ndarray, where: str, what: str = "boxes", allow_nan_rows: bool = False) -> np.ndarray:
+    """Return ``boxes`` as float64 (N, 7); raise :class:`DataError` for bad shapes, non-finite values or
+    non-positive sizes (rows that are entirely NaN are allowed when ``allow_nan_rows``)."""
+    b = np.asarray(boxes, dtype=np.float64)
+    if b.ndim == 1 and b.size == 0:
+        b = b.reshape(0, 7)
+    if b.ndim != 2 or b.shape[1] != 7:
+        raise DataError(f"{what} must have shape (N, 7) [x, y, z, l, w, h, yaw], got {b.shape}", where=where,
+                        fix="pass boxes in the labelfactory box convention")
+    rows = ~np.all(np.isnan(b), axis=1) if allow_nan_rows else np.ones(b.shape[0], bool)
+    bad = rows & ~(np.all(np.isfinite(b), axis=1) & np.all(b[:, 3:6] > 0, axis=1))
+    if bad.any():
+        raise DataError(f"{int(bad.sum())} of {b.shape[0]} {what} are non-finite or have non-positive size "
+                        f"(first: {b[np.flatnonzero(bad)[0]].tolist()})", where=where,
+                        fix="drop or repair these boxes upstream")
+    return b
+
+
+def make_local_queries(
+    boxes: np.ndarray,
+    class_names: Sequence[str],
+    target_boxes: np.ndarray | None = None,
+    target_class_names: Sequence[str | None] | None = None,
+    where: str = "local queries",
+) -> LocalQueries:
+    """Local-stream inputs. ``target_boxes`` (M, 7) holds each proposal's matched seen GT box, a NaN
+    row where unmatched; ``target_class_names`` its class (None/"" where unmatched). Without targets
+    (inference) every proposal is unmatched. In training, unmatched seen-class proposals are taught
+    "background" and unmatched unseen-class proposals are ignored by the loss."""
+    b = check_boxes(boxes, where, "local boxes")
+    labels = encode_labels(class_names, where)
+    if labels.shape[0] != b.shape[0]:
+        raise DataError(f"{b.shape[0]} local boxes but {labels.shape[0]} class names", where=where, fix="pass one class per box")
+    m = b.shape[0]
+    if target_boxes is None:
+        return LocalQueries(b, labels, np.full((m, 7), np.nan), np.full(m, -1, np.int64), np.zeros(m, bool))
+    t = check_boxes(target_boxes, where, "local target boxes", allow_nan_rows=True)
+    if t.shape[0] != m or target_class_names is None or len(target_class_names) != m:
+        raise DataError(f"need one target box and class per local box ({m}), got {t.shape[0]} boxes", where=where,
+                        fix="pass NaN rows / None classes for unmatched proposals")
+    matched = ~np.all(np.isnan(t), axis=1)
+    names = [n if ok else None for n, ok in zip(target_class_names, matched)]
+    if any(ok and not n for n, ok in zip(names, matched)):
+        raise DataError("a matched local target has no class name", where=where, fix="give every matched target its GT class")
+    t_labels = np.full(m, -1, np.int64)
+    if matched.any():
+        t_labels[matched] = encode_labels([n for n in names if n], where)
+    return LocalQueries(b, labels, t, t_labels, matched)
+
+
+# --------------------------------------------------------------------------- sensors
+
+
+def load_camera_image(camera: Camera) -> np.ndarray:
+    """RGB uint8 (H, W, 3) image of ``camera``; raises :class:`DataError` when missing, unreadable or
+    not of the calibrated size."""
+    img = cv2.imread(str(camera.image_path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DataError("image missing or unreadable", where=camera.image_path, fix="check the dataset root and the image file")
+    check_image_size(img, camera)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def check_image_size(image: np.ndarray, camera: Camera) -> None:
+    if image.ndim != 3 or image.shape[2] != 3 or image.shape[:2] != (camera.height, camera.width):
+        raise DataError(f"image is {image.shape}, calibration expects {camera.height}x{camera.width}x3",
+                        where=camera.image_path, fix="use the images the calibration belongs to")
+
+
+def scale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:
+    """Intrinsics of an image resized from ``src_size`` to ``dst_size`` (both (W, H)), pixel-centre exact."""
+    sx, sy = dst_size[0] / src_size[0], dst_size[1] / src_size[1]
+    out = np.array(K, dtype=np.float64)
+    out[0, 0] *= sx
+    out[0, 1] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (out[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (out[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def prepare_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """RGB uint8 (H, W, 3) -> normalised float32 (3, size[1], size[0])."""
+    resized = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    chw = (resized.astype(np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
+    return np.ascontiguousarray(chw.transpose(2, 0, 1))
+
+
+def prepare_points(points: np.ndarray, lidar_format: str, grid: BEVGrid, max_points: int, seed_key: str) -> np.ndarray:
+    """Raw LiDAR points (P, >=4) -> (P', 4) float32 ``(x, y, z, intensity in [0, 1])`` inside the grid,
+    at most ``max_points`` (uniform subsample seeded by ``seed_key``)."""
+    pts = np.asarray(points, dtype=np.float32)
+    if pts.ndim != 2 or pts.shape[1] < 4:
+        raise DataError(f"points must be (P, >=4), got {pts.shape}", where=seed_key, fix="load points with Frame.points()")
+    if lidar_format not in INTENSITY_SCALE:
+        raise DataError(f"unknown lidar format {lidar_format!r}", where=seed_key, fix=f"use one of {sorted(INTENSITY_SCALE)}")
+    out = pts[:, :4].copy()
+    out[:, 3] = np.clip(out[:, 3] * INTENSITY_SCALE[lidar_format], 0.0, 1.0)
+    x, y, z = out[:, 0], out[:, 1], out[:, 2]
+    keep = (x >= grid.x_min) & (x < grid.x_max) & (y >= grid.y_min) & (y < grid.y_max) & (z >= grid.z_min) & (z < grid.z_max)
+    out = out[keep]
+    if out.shape[0] > max_points:
+        rng = np.random.default_rng(zlib.crc32(seed_key.encode()))
+        out = out[np.sort(rng.choice(out.shape[0], max_points, replace=False))]
+    return out
+
+
+# --------------------------------------------------------------------------- samples and batches
+
+
+def make_sample(
+    frame: Frame,
+    spec: InputSpec,
+    boxes: np.ndarray | None = None,
+    class_names: Sequence[str] | None = None,
+    *,
+    velocity: np.ndarray | None = None,
+    local: LocalQueries | None = None,
+    images: Sequence[np.ndarray] | None = None,
+    points: np.ndarray | None = None,
+    teacher_proposals: HeatmapProposals | None = None,
+) -> FrameSample:
+    """Build one frame's inputs.
+
+    ``boxes`` (G, 7) and ``class_names`` (G,) are the training targets (the label pool); ``velocity``
+    (G, 2) m/s or NaN. ``images`` (RGB uint8 arrays in the order of the selected cameras) and ``points``
+    (raw (P, >=4) as :meth:`Frame.points` returns) override reading the files.
+    """
+    where = f"frame {frame.frame_id}"
+    b = check_boxes(np.zeros((0, 7)) if boxes is None else boxes, where)
+    names = [] if class_names is None else list(class_names)
+    if len(names) != b.shape[0]:
+        raise DataError(f"{b.shape[0]} boxes but {len(names)} class names", where=where, fix="pass one class name per box")
+    vel = np.full((b.shape[0], 2), np.nan) if velocity is None else np.asarray(velocity, np.float64).reshape(-1, 2)
+    if vel.shape[0] != b.shape[0]:
+        raise DataError(f"{vel.shape[0]} velocities for {b.shape[0]} boxes", where=where, fix="pass one (vx, vy) per box")
+    sample = FrameSample(frame.frame_id, boxes=b, labels=encode_labels(names, where), velocity=vel, local=local,
+                         teacher_proposals=teacher_proposals)
+    if spec.image_size is not None:
+        cams = list(frame.cameras) if spec.cameras is None else [frame.camera(n) for n in spec.cameras]
+        if not cams:
+            raise DataError("frame has no cameras but the model needs images", where=where, fix="use a dataset with cameras")
+        if images is not None and len(images) != len(cams):
+            raise DataError(f"{len(images)} images for {len(cams)} cameras", where=where, fix="pass one image per camera")
+        imgs = []
+        for i, cam in enumerate(cams):
+            img = load_camera_image(cam) if images is None else np.asarray(images[i])
+            if images is not None:
+                check_image_size(img, cam)
+            imgs.append(prepare_image(img, spec.image_size))
+        sample.images = np.stack(imgs)
+        sample.intrinsics = np.stack([scale_intrinsics(c.K, (c.width, c.height), spec.image_size) for c in cams])
+        sample.lidar2cam = np.stack([c.lidar2cam for c in cams])
+    if spec.load_points:
+        raw = frame.points() if points is None else points
+        sample.points = prepare_points(raw, frame.lidar_format, spec.grid, spec.max_points, frame.frame_id)
+    return sample
+
+
+def collate(samples: Sequence[FrameSample]) -> Batch:
+    """Stack samples into a :class:`Batch` (cameras padded, points concatenated)."""
+    if not samples:
+        raise ValueError("cannot collate an empty list of samples")
+    images = intrinsics = lidar2cam = camera_valid = None
+    with_images = [s.images is not None for s in samples]
+    if any(with_images):
+        if not all(with_images):
+            raise ValueError("either every sample of a batch has images or none has")
+        n = max(s.images.shape[0] for s in samples)
+        _, c, h, w = samples[0].images.shape
+        B = len(samples)
+        images = torch.zeros(B, n, c, h, w)
+        intrinsics = torch.eye(3).repeat(B, n, 1, 1)
+        lidar2cam = torch.eye(4).repeat(B, n, 1, 1)
+        camera_valid = torch.zeros(B, n, dtype=torch.bool)
+        for i, s in enumerate(samples):
+            k = s.images.shape[0]
+            if s.images.shape[1:] != (c, h, w):
+                raise ValueError(f"sample {s.frame_id} has images {s.images.shape[1:]}, expected {(c, h, w)}")
+            images[i, :k] = torch.from_numpy(s.images)
+            intrinsics[i, :k] = torch.from_numpy(s.intrinsics.astype(np.float32))
+            lidar2cam[i, :k] = torch.from_numpy(s.lidar2cam.astype(np.float32))
+            camera_valid[i, :k] = True
+    points = point_batch = None
+    if any(s.points is not None for s in samples):
+        pts = [np.zeros((0, 4), np.float32) if s.points is None else s.points for s in samples]
+        points = torch.from_numpy(np.concatenate(pts).astype(np.float32))
+        point_batch = torch.cat([torch.full((p.shape[0],), i, dtype=torch.int64) for i, p in enumerate(pts)])
+    proposals = None
+    if any(s.teacher_proposals is not None for s in samples):
+        proposals = [s.teacher_proposals or HeatmapProposals.from_numpy(np.zeros((0, 2)), np.zeros((0, len(CLASS_INDEX))),
+                                                                        np.zeros(0), np.zeros(0)) for s in samples]
+    return Batch(
+        frame_ids=[s.frame_id for s in samples],
+        images=images, intrinsics=intrinsics, lidar2cam=lidar2cam, camera_valid=camera_valid,
+        points=points, point_batch=point_batch,
+        boxes=[s.boxes for s in samples], labels=[s.labels for s in samples], velocity=[s.velocity for s in samples],
+        local=[s.local for s in samples], teacher_proposals=proposals,
+    )

@@ -1,0 +1,144 @@
+"""Saving and loading models and training checkpoints, atomically.
+
+A *model file* holds ``{"format", "kind", "config", "state_dict"}`` and rebuilds the model without the
+code that trained it (:func:`load_model`). A *training checkpoint* (``ckpt-<step>.pt`` in a work
+directory) also holds the optimizer state, the torch RNG state and the completed step count, so that
+resuming continues exactly where the run stopped. Every file is written to a temp name and renamed
+into place (:func:`labelfactory.store.atomic.atomic_path`); unreadable checkpoints are skipped when
+resuming, falling back to the previous good one.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from labelfactory.errors import StageError
+from labelfactory.models.config import StudentConfig, TeacherConfig
+from labelfactory.models.student import CenterPointStudent
+from labelfactory.models.teacher import BEVTeacher
+from labelfactory.store.atomic import atomic_path
+
+log = logging.getLogger(__name__)
+
+MODEL_FORMAT = "labelfactory-model-v1"
+CHECKPOINT_FORMAT = "labelfactory-train-v1"
+_CKPT_RE = re.compile(r"^ckpt-(\d{8})\.pt$")
+
+Model = BEVTeacher | CenterPointStudent
+_KINDS: dict[str, tuple[type, type]] = {
+    "teacher": (BEVTeacher, TeacherConfig),
+    "student": (CenterPointStudent, StudentConfig),
+}
+
+
+def build_model(cfg: TeacherConfig | StudentConfig, seed: int = 0) -> Model:
+    """A freshly initialised teacher or student; weights depend only on ``cfg`` and ``seed``."""
+    torch.manual_seed(seed)
+    if isinstance(cfg, TeacherConfig):
+        return BEVTeacher(cfg)
+    if isinstance(cfg, StudentConfig):
+        return CenterPointStudent(cfg)
+    raise TypeError(f"expected TeacherConfig or StudentConfig, got {type(cfg).__name__}")
+
+
+def save_torch(obj: dict[str, Any], path: str | Path) -> Path:
+    """``torch.save`` to a temp file next to ``path``, then rename (never a half-written file)."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+    return path
+
+
+def save_model(model: Model, path: str | Path) -> Path:
+    """Write ``model`` (kind, config and weights) to ``path`` atomically."""
+    config = model.cfg.model_dump(mode="json")
+    return save_torch({"format": MODEL_FORMAT, "kind": model.kind, "config": config, "state_dict": model.state_dict()}, path)
+
+
+def _read(path: Path) -> dict[str, Any]:
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise StageError("model file not found", where=path, fix="run the training stage that writes it") from None
+    except Exception as exc:  # torch raises many types for truncated/corrupt files
+        raise StageError(f"model file is corrupt or not a torch file ({type(exc).__name__}: {exc})", where=path,
+                         fix="delete it and rerun the training stage") from None
+    if not isinstance(obj, dict):
+        raise StageError("model file does not hold a labelfactory model", where=path, fix="rerun the training stage")
+    return obj
+
+
+def load_model(path: str | Path) -> Model:
+    """Rebuild a teacher or student from a file written by :func:`save_model` (eval mode)."""
+    path = Path(path)
+    obj = _read(path)
+    if obj.get("format") != MODEL_FORMAT or obj.get("kind") not in _KINDS:
+        raise StageError(f"not a labelfactory model file (format {obj.get('format')!r}, kind {obj.get('kind')!r})", where=path,
+                         fix="point to the artifact written by the teacher/student stage")
+    cls, cfg_cls = _KINDS[obj["kind"]]
+    model = cls(cfg_cls.model_validate(obj["config"]))
+    try:
+        model.load_state_dict(obj["state_dict"])
+    except RuntimeError as exc:
+        raise StageError(f"model weights do not fit its config: {exc}", where=path, fix="rerun the training stage") from None
+    return model.eval()
+
+
+def checkpoint_path(work_dir: str | Path, step: int) -> Path:
+    return Path(work_dir) / f"ckpt-{step:08d}.pt"
+
+
+def list_checkpoints(work_dir: str | Path) -> list[tuple[int, Path]]:
+    """``(step, path)`` of the training checkpoints in ``work_dir``, newest first."""
+    d = Path(work_dir)
+    if not d.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _CKPT_RE.match(p.name))]
+    return sorted(found, reverse=True)
+
+
+def save_checkpoint(work_dir: str | Path, step: int, model: Model, optimizer: torch.optim.Optimizer, keep: int = 2) -> Path:
+    """Write the training state after ``step`` completed steps; keep the newest ``keep`` checkpoints."""
+    path = save_torch(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "step": int(step),
+            "kind": model.kind,
+            "config": model.cfg.model_dump(mode="json"),
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+        },
+        checkpoint_path(work_dir, step),
+    )
+    for _, old in list_checkpoints(work_dir)[max(keep, 1) :]:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def load_latest_checkpoint(work_dir: str | Path, model: Model) -> dict[str, Any] | None:
+    """The newest readable checkpoint of ``work_dir`` that belongs to ``model``'s kind and config.
+
+    Corrupt, truncated or foreign checkpoints are skipped with a warning (the previous good one is
+    used). Returns the checkpoint dict, or None when there is none to resume from.
+    """
+    want = model.cfg.model_dump(mode="json")
+    for step, path in list_checkpoints(work_dir):
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            log.warning("skipping unreadable checkpoint %s (%s: %s)", path, type(exc).__name__, exc)
+            continue
+        if not isinstance(obj, dict) or obj.get("format") != CHECKPOINT_FORMAT or obj.get("step") != step:
+            log.warning("skipping %s: not a labelfactory training checkpoint", path)
+            continue
+        if obj.get("kind") != model.kind or obj.get("config") != want:
+            log.warning("skipping %s: it belongs to another model configuration", path)
+            continue
+        return obj
+    return None

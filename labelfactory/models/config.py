@@ -1,0 +1,198 @@
+"""Typed configurations of the teacher, the student and the training loop.
+
+All are pydantic models with ``extra="forbid"`` so stage sections can embed them directly (a mistyped
+key fails naming ``section.key``). ``default()`` is the 2-CPU-core configuration (128 x 128 BEV of
+0.8 m, 224 x 128 images, widths 32-64); ``tiny()`` the test configuration (32 x 32 BEV, 64 x 32 images,
+width 8) that trains in seconds. Every model predicts all :data:`labelfactory.classes.CLASSES`;
+``unseen_classes`` only selects which class channels get the unseen classification weight.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, field_validator, model_validator
+
+from labelfactory.classes import CLASS_INDEX, CLASSES, check_class
+from labelfactory.models.grid import BEVGrid
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _check_classes(names: tuple[str, ...]) -> tuple[str, ...]:
+    for name in names:
+        check_class(name, where="unseen_classes")
+    return tuple(names)
+
+
+def class_weight_vector(unseen_classes: tuple[str, ...], unseen_weight: float) -> list[float]:
+    """Per-class weight over :data:`CLASSES`: ``unseen_weight`` for ``unseen_classes``, else 1."""
+    w = [1.0] * len(CLASSES)
+    for name in unseen_classes:
+        w[CLASS_INDEX[name]] = float(unseen_weight)
+    return w
+
+
+class TeacherConfig(_Model):
+    """BEVOpen3D teacher: camera BEV (optionally + LiDAR occupancy), global and local streams."""
+
+    grid: BEVGrid = BEVGrid()
+    image_width: int = 224
+    image_height: int = 128
+    image_encoder_width: int = 32  # width of the image CNN's first stage
+    image_features: int = 64  # channels lifted to BEV per height
+    lift_heights: int = 8
+    bev_channels: int = 64  # BEV_t channels = decoder width (multiple of 4)
+    bev_levels: int = 2
+    lidar: bool = False
+    lidar_z_bins: int = 8
+    max_points: int = 60_000
+    # Global stream.
+    num_queries: int = 100
+    peak_kernel: int = 3
+    decoder_kind: Literal["transformer", "mlp"] = "transformer"
+    decoder_layers: int = 2
+    decoder_heads: int = 4
+    decoder_ffn: int = 128
+    memory_pool: int = 2  # BEV_t is average-pooled by this factor before cross-attention
+    gaussian_overlap: float = 0.1
+    min_radius: int = 2
+    match_cls: float = 0.15
+    match_center: float = 0.25
+    match_size: float = 0.25
+    match_max_center_distance: float | None = None
+    match_min_size_iou: float = 0.0
+    # Loss weights.
+    unseen_classes: tuple[str, ...] = ()
+    unseen_cls_weight: float = 0.45
+    heatmap_weight: float = 1.0
+    cls_weight: float = 1.0
+    box_weight: float = 0.25
+    lambda_rect: float = 1.0
+    # Inference.
+    score_threshold: float = 0.05
+    max_log_scale: float = 2.0  # local corrections scale sizes by at most exp(±this)
+
+    @field_validator("unseen_classes")
+    @classmethod
+    def _unseen(cls, names: tuple[str, ...]) -> tuple[str, ...]:
+        return _check_classes(names)
+
+    @model_validator(mode="after")
+    def _check(self) -> "TeacherConfig":
+        if self.bev_channels % 4:
+            raise ValueError(f"bev_channels must be a multiple of 4, got {self.bev_channels}")
+        if self.bev_channels % self.decoder_heads:
+            raise ValueError(f"bev_channels ({self.bev_channels}) must be divisible by decoder_heads ({self.decoder_heads})")
+        H, W = self.grid.shape
+        if H % (2**self.bev_levels) or W % (2**self.bev_levels) or H % self.memory_pool or W % self.memory_pool:
+            raise ValueError(f"BEV grid {H}x{W} must be divisible by 2**bev_levels and memory_pool")
+        return self
+
+    @classmethod
+    def tiny(cls, **overrides) -> "TeacherConfig":
+        base = dict(
+            grid=BEVGrid.tiny(), image_width=64, image_height=32, image_encoder_width=8, image_features=8,
+            lift_heights=4, bev_channels=16, bev_levels=1, lidar_z_bins=4, max_points=4000, num_queries=16,
+            decoder_layers=1, decoder_heads=2, decoder_ffn=32, memory_pool=2,
+        )
+        return cls(**{**base, **overrides})
+
+    @property
+    def num_classes(self) -> int:
+        return len(CLASSES)
+
+    def class_weights(self) -> list[float]:
+        """Per-class classification weight: ``unseen_cls_weight`` for unseen classes, else 1."""
+        return class_weight_vector(self.unseen_classes, self.unseen_cls_weight)
+
+
+class HPDConfig(_Model):
+    """Heatmap Proposal Distillation (BEVOpen3D eq. 13) schedule and weights."""
+
+    enabled: bool = False
+    warmup_steps: int = 200
+    interval: int = 1  # apply every ``interval`` steps after the warm-up
+    k: int = 100
+    radius: float = 2.0  # rho, metres
+    lambda_prior: float = 1.0
+    lambda_score: float = 1.0
+    weight: float = 1.0
+    peak_kernel: int = 3
+
+    def active(self, step: int) -> bool:
+        """Whether HPD applies at 0-based training ``step``."""
+        return self.enabled and step >= self.warmup_steps and (step - self.warmup_steps) % max(self.interval, 1) == 0
+
+
+class StudentConfig(_Model):
+    """LiDAR-only CenterPoint-style student."""
+
+    grid: BEVGrid = BEVGrid()
+    max_points: int = 60_000
+    pillar_channels: int = 32
+    backbone_channels: int = 64
+    backbone_levels: int = 2
+    backbone_blocks: int = 1
+    head_channels: int = 64
+    with_velocity: bool = False
+    gaussian_overlap: float = 0.1
+    min_radius: int = 2
+    unseen_classes: tuple[str, ...] = ()
+    unseen_cls_weight: float = 1.0
+    heatmap_weight: float = 1.0
+    reg_weight: float = 0.25
+    velocity_code_weight: float = 0.2
+    # Decoding.
+    peak_kernel: int = 3
+    pre_max: int = 500
+    score_threshold: float = 0.1
+    nms_iou: float = 0.2
+    max_detections: int = 200
+    hpd: HPDConfig = HPDConfig()
+
+    @field_validator("unseen_classes")
+    @classmethod
+    def _unseen(cls, names: tuple[str, ...]) -> tuple[str, ...]:
+        return _check_classes(names)
+
+    @model_validator(mode="after")
+    def _check(self) -> "StudentConfig":
+        H, W = self.grid.shape
+        if H % (2**self.backbone_levels) or W % (2**self.backbone_levels):
+            raise ValueError(f"BEV grid {H}x{W} must be divisible by 2**backbone_levels")
+        return self
+
+    @classmethod
+    def tiny(cls, **overrides) -> "StudentConfig":
+        base = dict(
+            grid=BEVGrid.tiny(), max_points=4000, pillar_channels=8, backbone_channels=16, backbone_levels=1,
+            head_channels=16, pre_max=64, max_detections=32,
+            hpd=HPDConfig(k=16, warmup_steps=0),
+        )
+        return cls(**{**base, **overrides})
+
+    @property
+    def num_classes(self) -> int:
+        return len(CLASSES)
+
+    def class_weights(self) -> list[float]:
+        """Per-class classification weight: ``unseen_cls_weight`` for unseen classes, else 1."""
+        return class_weight_vector(self.unseen_classes, self.unseen_cls_weight)
+
+
+class TrainConfig(_Model):
+    """The generic training loop: AdamW, linear warm-up then cosine decay, gradient clipping."""
+
+    steps: int = 2000
+    lr: float = 2e-3
+    weight_decay: float = 1e-2
+    warmup_steps: int = 50
+    min_lr_ratio: float = 0.05
+    grad_clip: float = 10.0
+    seed: int = 0
+    checkpoint_every: int = 200
+    keep_checkpoints: int = 2
+    log_every: int = 10

@@ -1,0 +1,143 @@
+"""Heatmap Proposal Distillation (BEVOpen3D, eq. 13).
+
+A *heatmap proposal* is a top-K local maximum of a class heatmap: its BEV centre (the peak cell's
+centre, metres), the class-probability vector at that cell ``p`` (C,), its class ``c`` and its peak
+confidence ``w = p_c``. Teacher proposals are matched to student proposals greedily: teacher proposals
+in order of decreasing confidence each take the nearest still-unmatched student proposal of the same
+class within ``radius`` metres. The loss over the matched pairs ``i`` is
+
+    L_HPD = Σ_i w_i [λ_prior ||p_S,i − p_T,i||² + λ_score |p_S,i,c − p_T,i,c|] / Σ_i w_i
+
+with ``w_i`` the teacher's confidence; teacher values are constants, gradients flow into ``p_S``.
+Frames are pooled (one sum over all matches of the batch). No match gives a zero loss.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from labelfactory.models.grid import BEVGrid
+from labelfactory.models.heatmap import gather_cells, topk_peaks
+
+
+@dataclass
+class HeatmapProposals:
+    """Heatmap proposals of one frame: ``centers`` (K, 2) metres, ``probs`` (K, C), ``labels`` (K,)
+    int64 class index, ``scores`` (K,) peak confidence (= ``probs[k, labels[k]]``)."""
+
+    centers: torch.Tensor
+    probs: torch.Tensor
+    labels: torch.Tensor
+    scores: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.labels.shape[0])
+
+    def detach(self) -> "HeatmapProposals":
+        return HeatmapProposals(self.centers.detach(), self.probs.detach(), self.labels.detach(), self.scores.detach())
+
+    def to_numpy(self) -> dict[str, np.ndarray]:
+        """Plain arrays (for storage): centers (K, 2) float64, probs (K, C) float32, labels, scores."""
+        return {
+            "centers": self.centers.detach().double().numpy(),
+            "probs": self.probs.detach().float().numpy(),
+            "labels": self.labels.detach().numpy().astype(np.int64),
+            "scores": self.scores.detach().float().numpy(),
+        }
+
+    @classmethod
+    def from_numpy(cls, centers: np.ndarray, probs: np.ndarray, labels: np.ndarray, scores: np.ndarray) -> "HeatmapProposals":
+        return cls(
+            torch.as_tensor(np.asarray(centers, np.float32)).reshape(-1, 2),
+            torch.as_tensor(np.asarray(probs, np.float32)),
+            torch.as_tensor(np.asarray(labels, np.int64)).reshape(-1),
+            torch.as_tensor(np.asarray(scores, np.float32)).reshape(-1),
+        )
+
+
+def extract_proposals(
+    probs: torch.Tensor, grid: BEVGrid, k: int, kernel: int = 3, min_score: float = 0.0
+) -> list[HeatmapProposals]:
+    """Top-``k`` heatmap proposals per frame of class probabilities ``probs`` (B, C, H, W) on ``grid``.
+
+    Peaks are chosen on detached values; ``probs`` vectors keep their graph (for the student). Peaks
+    with confidence <= ``min_score`` (e.g. the zeros left by max-pool suppression) are dropped.
+    """
+    peaks = topk_peaks(probs.detach(), k, kernel)
+    vectors = gather_cells(probs, peaks.iy, peaks.ix)  # (B, K, C)
+    centers = grid.cell_to_world(peaks.cell_centers())  # (B, K, 2)
+    out = []
+    for b in range(probs.shape[0]):
+        keep = peaks.scores[b] > min_score
+        out.append(HeatmapProposals(centers[b][keep], vectors[b][keep], peaks.labels[b][keep], peaks.scores[b][keep]))
+    return out
+
+
+def greedy_match(
+    t_centers: np.ndarray,
+    t_labels: np.ndarray,
+    t_scores: np.ndarray,
+    s_centers: np.ndarray,
+    s_labels: np.ndarray,
+    radius: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy nearest-neighbour matching, same class, within ``radius`` (inclusive).
+
+    Teacher proposals are visited by decreasing score (ties: lower index); each takes the nearest
+    unmatched student proposal (ties: lower index). Returns (teacher indices, student indices).
+    """
+    t_centers = np.asarray(t_centers, np.float64).reshape(-1, 2)
+    s_centers = np.asarray(s_centers, np.float64).reshape(-1, 2)
+    if t_centers.shape[0] == 0 or s_centers.shape[0] == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    dist = np.linalg.norm(t_centers[:, None] - s_centers[None], axis=-1)
+    dist[(np.asarray(t_labels)[:, None] != np.asarray(s_labels)[None, :]) | (dist > radius)] = np.inf
+    taken = np.zeros(s_centers.shape[0], dtype=bool)
+    ti, si = [], []
+    for t in np.argsort(-np.asarray(t_scores, np.float64), kind="stable"):
+        row = np.where(taken, np.inf, dist[t])
+        s = int(np.argmin(row))
+        if np.isfinite(row[s]):
+            taken[s] = True
+            ti.append(int(t))
+            si.append(s)
+    return np.asarray(ti, np.int64), np.asarray(si, np.int64)
+
+
+def hpd_loss(
+    teacher: list[HeatmapProposals],
+    student: list[HeatmapProposals],
+    radius: float,
+    lambda_prior: float = 1.0,
+    lambda_score: float = 1.0,
+) -> tuple[torch.Tensor, int]:
+    """Eq. 13 over a batch: per-frame teacher/student proposals -> (loss scalar, number of matches)."""
+    if len(teacher) != len(student):
+        raise ValueError(f"{len(teacher)} teacher frames but {len(student)} student frames")
+    num = None
+    den = 0.0
+    matches = 0
+    for t, s in zip(teacher, student):
+        ti, si = greedy_match(
+            t.centers.detach().numpy(), t.labels.numpy(), t.scores.detach().numpy(),
+            s.centers.detach().numpy(), s.labels.numpy(), radius,
+        )
+        if ti.size == 0:
+            continue
+        ti_t, si_t = torch.from_numpy(ti), torch.from_numpy(si)
+        p_t = t.probs.detach()[ti_t].to(s.probs.dtype)
+        p_s = s.probs[si_t]
+        c = t.labels[ti_t]
+        w = t.scores.detach()[ti_t].to(s.probs.dtype)
+        prior = (p_s - p_t).pow(2).sum(dim=1)
+        score = (p_s.gather(1, c[:, None]) - p_t.gather(1, c[:, None])).abs().squeeze(1)
+        term = (w * (lambda_prior * prior + lambda_score * score)).sum()
+        num = term if num is None else num + term
+        den += float(w.sum())
+        matches += int(ti.size)
+    if num is None or den <= 0:
+        return torch.zeros(()), 0
+    return num / den, matches

@@ -1,0 +1,372 @@
+"""BEVOpen3D teacher: camera BEV features, a global (heatmap-query) stream and a local (GBS-query) stream.
+
+``BEV_t``: a stride-8 image CNN on every camera, Simple-BEV lifting over ``lift_heights`` heights
+(+ the camera-coverage map and, with ``lidar=True``, a LiDAR occupancy BEV), then a BEV U-Net.
+
+*Global stream*: a 1x1 conv gives per-class centre heatmaps (CenterPoint Gaussian targets, focal loss);
+the top-K peaks become queries (BEV_t at the peak cell + an embedding of the peak class + the
+sinusoidal encoding of the cell), decoded by the shared DEC_phi into class logits and a box code
+:data:`GLOBAL_CODE`. Queries are assigned to the target pool (seen GT + unseen GBS proposals) by
+class-aware Hungarian matching; losses: sigmoid focal classification (per-class weights, 0.45 for
+unseen classes by default) and L1 on the box code.
+
+*Local stream* (Seen-Guided Local Query): each GBS box is rasterised on the grid, BEV_t is max-pooled
+over its cells, an embedding of its geometry and the encoding of its centre cell are added, and the
+same DEC_phi predicts class logits and the 8-D correction :data:`LOCAL_CODE`. Supervised by the
+matched seen GT (smooth-L1 + focal), weight ``lambda_rect``: matched proposals learn their GT's class
+and box, unmatched seen-class proposals learn "background", unmatched unseen-class proposals are
+ignored (nothing to judge them against). The geometry embedding (z, log size, yaw of the GBS box) is
+our addition: the correction needs the box it corrects, and it is class-agnostic so it transfers
+to unseen classes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from labelfactory.classes import CLASS_INDEX
+from labelfactory.geometry.boxes import normalize_yaw
+from labelfactory.models.assign import MatchWeights, hungarian_assign, matching_cost
+from labelfactory.models.batch import Batch, LocalQueries
+from labelfactory.models.config import TeacherConfig
+from labelfactory.models.decoder import QueryDecoder, prediction_head
+from labelfactory.models.detections import Detections, RefinedBoxes
+from labelfactory.models.encoders import BEVUNet, ImageEncoder, conv_block, lidar_occupancy
+from labelfactory.models.heatmap import PRIOR_BIAS, Peaks, build_center_targets, gather_cells, heatmap_focal_loss, topk_peaks
+from labelfactory.models.hpd import HeatmapProposals, extract_proposals
+from labelfactory.models.lifting import lift_heights, lift_to_bev
+from labelfactory.models.losses import masked_l1, masked_smooth_l1, sigmoid_focal_loss
+from labelfactory.models.posenc import sinusoidal_2d
+from labelfactory.models.rasterize import box_cells, box_max_pool
+
+#: Global box code: centre offset in cells from the query's cell centre, z (m), log sizes, yaw sin/cos.
+GLOBAL_CODE: tuple[str, ...] = ("off_x", "off_y", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw")
+#: Local correction: centre offsets (m, lidar frame), log size ratios, sin/cos of the yaw change.
+LOCAL_CODE: tuple[str, ...] = ("dx", "dy", "dz", "log_sl", "log_sw", "log_sh", "sin_dyaw", "cos_dyaw")
+
+
+def encode_correction(boxes: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """The :data:`LOCAL_CODE` correction that turns ``boxes`` into ``targets``, both (M, 7) -> (M, 8)."""
+    dyaw = torch.remainder(targets[:, 6] - boxes[:, 6] + torch.pi, 2 * torch.pi) - torch.pi
+    return torch.cat(
+        [targets[:, :3] - boxes[:, :3], torch.log(targets[:, 3:6] / boxes[:, 3:6]), dyaw.sin()[:, None], dyaw.cos()[:, None]],
+        dim=1,
+    )
+
+
+def apply_correction(boxes: np.ndarray, correction: np.ndarray, max_log_scale: float) -> np.ndarray:
+    """Apply :data:`LOCAL_CODE` corrections (M, 8) to ``boxes`` (M, 7); log scales clipped to ±max."""
+    b = np.asarray(boxes, dtype=np.float64)
+    c = np.asarray(correction, dtype=np.float64)
+    out = b.copy()
+    out[:, :3] = b[:, :3] + c[:, :3]
+    out[:, 3:6] = b[:, 3:6] * np.exp(np.clip(c[:, 3:6], -max_log_scale, max_log_scale))
+    out[:, 6] = normalize_yaw(b[:, 6] + np.arctan2(c[:, 6], c[:, 7]))
+    return out
+
+
+def box_geometry(boxes: torch.Tensor) -> torch.Tensor:
+    """Translation-free geometry of boxes (M, 7) -> (M, 6): ``z, log l, log w, log h, sin yaw, cos yaw``."""
+    return torch.cat([boxes[:, 2:3], torch.log(boxes[:, 3:6]), boxes[:, 6:7].sin(), boxes[:, 6:7].cos()], dim=1)
+
+
+@dataclass
+class GlobalOutput:
+    """Global-stream output: ``peaks`` (B, K) query cells/classes/heatmap scores, ``logits`` (B, K, C),
+    ``box_code`` (B, K, 8) in :data:`GLOBAL_CODE`."""
+
+    peaks: Peaks
+    logits: torch.Tensor
+    box_code: torch.Tensor
+
+
+@dataclass
+class LocalOutput:
+    """Local-stream output over all frames' proposals concatenated (M rows): ``logits`` (M, C),
+    ``correction`` (M, 8), ``batch_index`` (M,), ``has_cells`` (M,) bool, ``boxes`` (M, 7) inputs."""
+
+    logits: torch.Tensor
+    correction: torch.Tensor
+    batch_index: torch.Tensor
+    has_cells: torch.Tensor
+    boxes: torch.Tensor
+
+
+@dataclass
+class TeacherOutput:
+    bev: torch.Tensor  # (B, ch, H, W) BEV_t
+    heatmap_logits: torch.Tensor  # (B, C, H, W)
+    global_: GlobalOutput
+    local: LocalOutput | None
+
+
+@dataclass
+class TeacherPrediction:
+    """Everything the frozen teacher says about one frame (one forward pass)."""
+
+    refined: RefinedBoxes | None
+    detections: Detections
+    proposals: HeatmapProposals
+
+
+class BEVTeacher(nn.Module):
+    """The BEVOpen3D teacher. ``forward(batch) -> TeacherOutput``; ``training_loss(batch)``; ``predict``."""
+
+    kind = "teacher"
+
+    def __init__(self, cfg: TeacherConfig):
+        super().__init__()
+        self.cfg = cfg
+        C, ch = cfg.num_classes, cfg.bev_channels
+        self.grid = cfg.grid
+        self.image_encoder = ImageEncoder(cfg.image_encoder_width, cfg.image_features)
+        self.register_buffer("heights", lift_heights(cfg.grid, cfg.lift_heights), persistent=False)
+        in_ch = cfg.image_features * cfg.lift_heights + 1 + (cfg.lidar_z_bins if cfg.lidar else 0)
+        self.bev_reduce = conv_block(in_ch, ch, kernel=1)  # heights x features -> BEV channels (Simple-BEV)
+        self.bev_encoder = BEVUNet(ch, ch, ch, levels=cfg.bev_levels)
+        self.heatmap_head = nn.Conv2d(ch, C, 1)
+        nn.init.constant_(self.heatmap_head.bias, PRIOR_BIAS)
+        self.class_embed = nn.Linear(C, ch)
+        self.geometry_embed = nn.Sequential(nn.Linear(6, ch), nn.ReLU(inplace=True), nn.Linear(ch, ch))
+        self.decoder = QueryDecoder(ch, cfg.decoder_layers, cfg.decoder_heads, cfg.decoder_ffn, cfg.decoder_kind)
+        self.cls_head = prediction_head(ch, C, PRIOR_BIAS)
+        self.global_box_head = prediction_head(ch, 8)
+        self.local_box_head = prediction_head(ch, 8, [0.0] * 7 + [1.0])
+        with torch.no_grad():
+            self.local_box_head[-1].weight.mul_(0.01)  # start near the identity correction
+        self.register_buffer("class_weight", torch.tensor(cfg.class_weights()), persistent=False)
+        unseen = torch.zeros(C, dtype=torch.bool)
+        unseen[[CLASS_INDEX[c] for c in cfg.unseen_classes]] = True
+        self.register_buffer("unseen_mask", unseen, persistent=False)
+        # Encodings of the pooled memory cells, at their centres in full-grid cell coordinates.
+        H, W = cfg.grid.shape
+        p = cfg.memory_pool
+        gy, gx = torch.meshgrid(torch.arange(H // p), torch.arange(W // p), indexing="ij")
+        centres = (torch.stack([gx, gy], dim=-1).float() + 0.5) * p
+        self.register_buffer("memory_pos", sinusoidal_2d(centres, ch, (H, W)).reshape(1, -1, ch), persistent=False)
+
+    # ------------------------------------------------------------------ features
+
+    def bev_features(self, batch: Batch) -> torch.Tensor:
+        """BEV_t (B, bev_channels, H, W)."""
+        if batch.images is None:
+            raise ValueError("the teacher needs camera images; build samples with InputSpec.for_teacher(cfg)")
+        B, N = batch.images.shape[:2]
+        feats = self.image_encoder(batch.images.flatten(0, 1))
+        feats = feats.view(B, N, *feats.shape[1:])
+        lifted, coverage = lift_to_bev(
+            feats, batch.intrinsics, batch.lidar2cam, batch.camera_valid, batch.image_size, self.grid, self.heights
+        )
+        parts = [lifted, coverage]
+        if self.cfg.lidar:
+            if batch.points is None:
+                raise ValueError("teacher.lidar is on but the batch has no points; build samples with InputSpec.for_teacher(cfg)")
+            parts.append(lidar_occupancy(batch.points, batch.point_batch, B, self.grid, self.cfg.lidar_z_bins))
+        return self.bev_encoder(self.bev_reduce(torch.cat(parts, dim=1)))
+
+    def _memory(self, bev: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        if self.cfg.decoder_kind != "transformer":
+            return None, None
+        pooled = F.avg_pool2d(bev, self.cfg.memory_pool) if self.cfg.memory_pool > 1 else bev
+        memory = pooled.flatten(2).transpose(1, 2)
+        return memory, self.memory_pos.expand(bev.shape[0], -1, -1)
+
+    # ------------------------------------------------------------------ streams
+
+    def global_stream(self, bev: torch.Tensor, heatmap_logits: torch.Tensor, memory) -> GlobalOutput:
+        """Top-K heatmap peaks as queries through DEC_phi."""
+        peaks = topk_peaks(torch.sigmoid(heatmap_logits).detach(), self.cfg.num_queries, self.cfg.peak_kernel)
+        q = gather_cells(bev, peaks.iy, peaks.ix)
+        q = q + self.class_embed(F.one_hot(peaks.labels, self.cfg.num_classes).to(q.dtype))
+        pos = sinusoidal_2d(peaks.cell_centers(), self.cfg.bev_channels, self.grid.shape)
+        valid = torch.ones(q.shape[:2], dtype=torch.bool)
+        x = self.decoder(q, pos, valid, *memory)
+        return GlobalOutput(peaks, self.cls_head(x), self.global_box_head(x))
+
+    def local_stream(self, bev: torch.Tensor, local: list[LocalQueries | None], memory) -> LocalOutput | None:
+        """Seen-Guided Local Query on every frame's GBS boxes (None when the batch has none)."""
+        counts = [0 if q is None else len(q) for q in local]
+        if sum(counts) == 0:
+            return None
+        boxes = torch.from_numpy(np.concatenate([q.boxes for q in local if q is not None and len(q)])).to(bev.dtype)
+        batch_index = torch.repeat_interleave(torch.arange(len(local)), torch.tensor(counts))
+        pooled, has_cells = box_max_pool(bev, box_cells(boxes, self.grid), batch_index)
+        q = pooled + self.geometry_embed(box_geometry(boxes))
+        centre_cell = torch.floor(self.grid.world_to_cell(boxes[:, :2])) + 0.5
+        pos = sinusoidal_2d(centre_cell, self.cfg.bev_channels, self.grid.shape)
+        # Pad to (B, M_max, ch) so that DEC_phi's self-attention stays within a frame.
+        B, m_max, ch = len(local), max(counts), q.shape[1]
+        slot = torch.cat([torch.arange(c) for c in counts])
+        q_pad = q.new_zeros(B, m_max, ch)
+        pos_pad = q.new_zeros(B, m_max, ch)
+        valid = torch.zeros(B, m_max, dtype=torch.bool)
+        q_pad[batch_index, slot] = q
+        pos_pad[batch_index, slot] = pos
+        valid[batch_index, slot] = True
+        x = self.decoder(q_pad, pos_pad, valid, *memory)[batch_index, slot]
+        return LocalOutput(self.cls_head(x), self.local_box_head(x), batch_index, has_cells, boxes)
+
+    def forward(self, batch: Batch) -> TeacherOutput:
+        bev = self.bev_features(batch)
+        heatmap_logits = self.heatmap_head(bev)
+        memory = self._memory(bev)
+        return TeacherOutput(bev, heatmap_logits, self.global_stream(bev, heatmap_logits, memory),
+                             self.local_stream(bev, batch.local, memory))
+
+    # ------------------------------------------------------------------ decoding
+
+    def decode_global_boxes(self, out: GlobalOutput) -> torch.Tensor:
+        """Boxes (B, K, 7) of the global queries (sizes clipped to exp(±6) m)."""
+        code = out.box_code
+        centre = self.grid.cell_to_world(out.peaks.cell_centers() + code[..., :2])
+        dims = torch.exp(code[..., 3:6].clamp(-6.0, 6.0))
+        yaw = torch.atan2(code[..., 6], code[..., 7])
+        return torch.cat([centre, code[..., 2:3], dims, yaw[..., None]], dim=-1)
+
+    # ------------------------------------------------------------------ losses
+
+    def training_loss(self, batch: Batch, step: int = 0) -> tuple[torch.Tensor, dict[str, float]]:
+        """Total loss and its parts (floats) for one batch. ``step`` is unused (uniform loop API)."""
+        out = self(batch)
+        cfg = self.cfg
+        C = cfg.num_classes
+        targets = [
+            build_center_targets(b, l, self.grid, C, min_overlap=cfg.gaussian_overlap, min_radius=cfg.min_radius)
+            for b, l in zip(batch.boxes, batch.labels)
+        ]
+        hm_loss = heatmap_focal_loss(out.heatmap_logits, torch.stack([t.heatmap for t in targets]), self.class_weight)
+        g_cls, g_box, n_pos = self._global_loss(out.global_, batch, [t.keep for t in targets])
+        parts = {"heatmap": hm_loss, "global_cls": g_cls, "global_box": g_box}
+        total = cfg.heatmap_weight * hm_loss + cfg.cls_weight * g_cls + cfg.box_weight * g_box
+        if out.local is not None:
+            l_cls, l_box = self._local_loss(out.local, batch)
+            parts.update(local_cls=l_cls, local_box=l_box)
+            total = total + cfg.lambda_rect * (l_cls + l_box)
+        logged = {k: float(v.detach()) for k, v in parts.items()}
+        logged["matched"] = float(n_pos)
+        return total, logged
+
+    def _global_loss(self, out: GlobalOutput, batch: Batch, keeps: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, int]:
+        cfg = self.cfg
+        weights = MatchWeights(cfg.match_cls, cfg.match_center, cfg.match_size, cfg.match_max_center_distance,
+                               cfg.match_min_size_iou)
+        pred_boxes = self.decode_global_boxes(out).detach().double().numpy()
+        cls_target = torch.zeros_like(out.logits)
+        rows_b, rows_q, gt_rows = [], [], []
+        for b in range(out.logits.shape[0]):
+            gt = batch.boxes[b][keeps[b]]
+            gl = batch.labels[b][keeps[b]]
+            cost = matching_cost(out.logits[b], pred_boxes[b], out.peaks.labels[b].numpy(), gt, gl, self.grid.extent, weights)
+            qi, gj = hungarian_assign(cost)
+            cls_target[b, torch.from_numpy(qi), torch.from_numpy(gl[gj])] = 1.0
+            rows_b.append(np.full(qi.size, b))
+            rows_q.append(qi)
+            gt_rows.append(gt[gj])
+        n_pos = int(sum(q.size for q in rows_q))
+        norm = max(n_pos, 1)
+        cls_loss = sigmoid_focal_loss(out.logits, cls_target, self.class_weight) / norm
+        if n_pos == 0:
+            return cls_loss, out.box_code.sum() * 0.0, 0
+        bi = torch.from_numpy(np.concatenate(rows_b))
+        qi = torch.from_numpy(np.concatenate(rows_q))
+        gt = torch.from_numpy(np.concatenate(gt_rows)).to(out.box_code.dtype)
+        query_cell = out.peaks.cell_centers()[bi, qi]
+        offset = self.grid.world_to_cell(gt[:, :2]) - query_cell
+        code_t = torch.cat([offset, gt[:, 2:3], torch.log(gt[:, 3:6]), gt[:, 6:7].sin(), gt[:, 6:7].cos()], dim=1)
+        pred = out.box_code[bi, qi]
+        box_loss = masked_l1(pred, code_t, torch.ones_like(pred)) / norm
+        return cls_loss, box_loss, n_pos
+
+    def _local_loss(self, out: LocalOutput, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        frames = [q for q in batch.local if q is not None and len(q)]
+        matched = torch.from_numpy(np.concatenate([q.matched for q in frames])) & out.has_cells
+        t_labels = torch.from_numpy(np.concatenate([q.target_labels for q in frames]))
+        proposal_labels = torch.from_numpy(np.concatenate([q.labels for q in frames]))
+        cls_target = torch.zeros_like(out.logits)
+        rows = torch.nonzero(matched).squeeze(1)
+        cls_target[rows, t_labels[rows]] = 1.0
+        # Unmatched proposals of seen classes are GBS false positives (background targets); unmatched
+        # proposals of unseen classes have no GT to be judged against and get no local loss.
+        judged = matched | ~self.unseen_mask[proposal_labels]
+        use = (out.has_cells & judged).to(out.logits.dtype)[:, None]
+        norm = max(int(matched.sum()), 1)
+        cls_loss = sigmoid_focal_loss(out.logits, cls_target, use * self.class_weight) / norm
+        if rows.numel() == 0:
+            return cls_loss, out.correction.sum() * 0.0
+        targets = torch.from_numpy(np.concatenate([q.target_boxes for q in frames])).to(out.boxes.dtype)
+        code_t = encode_correction(out.boxes[rows], targets[rows])
+        pred = out.correction[rows]
+        box_loss = masked_smooth_l1(pred, code_t, torch.ones_like(pred)) / norm
+        return cls_loss, box_loss
+
+    # ------------------------------------------------------------------ inference
+
+    @torch.no_grad()
+    def predict(
+        self, batch: Batch, num_proposals: int | None = None, score_threshold: float | None = None
+    ) -> list[TeacherPrediction]:
+        """One frozen forward pass: per frame, the refined local boxes (None without local queries), the
+        global detections (score = sigmoid(class logit) x heatmap peak score, at the query's class,
+        kept when >= ``score_threshold``) and the top-``num_proposals`` heatmap proposals for HPD."""
+        was_training = self.training
+        self.eval()
+        try:
+            out = self(batch)
+        finally:
+            self.train(was_training)
+        thr = self.cfg.score_threshold if score_threshold is None else score_threshold
+        k = self.cfg.num_queries if num_proposals is None else num_proposals
+        proposals = extract_proposals(torch.sigmoid(out.heatmap_logits), self.grid, k, self.cfg.peak_kernel)
+        detections = self._global_detections(out.global_, thr)
+        refined = self._refined(out.local, batch)
+        return [TeacherPrediction(refined[b], detections[b], proposals[b].detach()) for b in range(len(batch))]
+
+    def refine(self, batch: Batch) -> list[RefinedBoxes | None]:
+        """Locally refined GBS boxes of every frame (row-aligned with ``batch.local``)."""
+        return [p.refined for p in self.predict(batch)]
+
+    def detect(self, batch: Batch, score_threshold: float | None = None) -> list[Detections]:
+        """Global top-K detections of every frame."""
+        return [p.detections for p in self.predict(batch, score_threshold=score_threshold)]
+
+    def _global_detections(self, out: GlobalOutput, threshold: float) -> list[Detections]:
+        boxes = self.decode_global_boxes(out).double().numpy()
+        probs = torch.sigmoid(out.logits)
+        labels = out.peaks.labels
+        scores = (probs.gather(2, labels[..., None]).squeeze(2) * out.peaks.scores).numpy()
+        result = []
+        for b in range(boxes.shape[0]):
+            keep = scores[b] >= threshold
+            order = np.argsort(-scores[b][keep], kind="stable")
+            idx = np.flatnonzero(keep)[order]
+            result.append(Detections(boxes[b][idx], scores[b][idx].astype(np.float32), labels[b].numpy()[idx].astype(np.int64),
+                                     probs[b].numpy()[idx].astype(np.float32), np.full((idx.size, 2), np.nan)))
+        return result
+
+    def _refined(self, out: LocalOutput | None, batch: Batch) -> list[RefinedBoxes | None]:
+        result: list[RefinedBoxes | None] = [None if q is None else _empty_refined(q, self.cfg.num_classes) for q in batch.local]
+        if out is None:
+            return result
+        probs = torch.sigmoid(out.logits).numpy().astype(np.float32)
+        corr = out.correction.double().numpy()
+        has = out.has_cells.numpy()
+        bidx = out.batch_index.numpy()
+        for b, q in enumerate(batch.local):
+            if q is None or len(q) == 0:
+                continue
+            rows = np.flatnonzero(bidx == b)
+            boxes = np.where(has[rows, None], apply_correction(q.boxes, corr[rows], self.cfg.max_log_scale), q.boxes)
+            p = np.where(has[rows, None], probs[rows], 0.0).astype(np.float32)
+            result[b] = RefinedBoxes(boxes, p[np.arange(rows.size), q.labels], q.labels.copy(), p, has[rows].copy())
+        return result
+
+
+def _empty_refined(q: LocalQueries, num_classes: int) -> RefinedBoxes:
+    m = len(q)
+    return RefinedBoxes(q.boxes.copy(), np.zeros(m, np.float32), q.labels.copy(), np.zeros((m, num_classes), np.float32),
+                        np.zeros(m, bool))

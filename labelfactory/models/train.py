@@ -1,0 +1,153 @@
+"""A generic, seeded, resumable CPU training loop for the teacher and the student.
+
+``train(model, batches, cfg, work_dir=...)`` runs ``cfg.steps`` AdamW steps of
+``model.training_loss(batch, step)``. Reproducibility: the batch order is a function of
+``(cfg.seed, epoch)`` only, the learning rate a function of the step only, deterministic algorithms
+are switched on for the run, and checkpoints carry the optimizer and RNG states, so an interrupted run
+resumed from its last checkpoint continues exactly as an uninterrupted one (same thread count).
+"""
+
+from __future__ import annotations
+
+import math
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+import torch
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from labelfactory.errors import StageError
+from labelfactory.models.batch import Batch
+from labelfactory.models.checkpoint import Model, load_latest_checkpoint, save_checkpoint
+from labelfactory.models.config import TrainConfig
+
+BatchSource = Sequence[Batch] | Callable[[int], Batch]
+
+
+@dataclass
+class TrainResult:
+    """``steps``: completed steps; ``resumed_from``: the checkpoint step resumed from (None = fresh);
+    ``history``: per-step loss parts of the steps run in this call (``loss`` = the total)."""
+
+    steps: int
+    resumed_from: int | None
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up over ``warmup_steps``, then cosine decay to ``min_lr_ratio`` at ``steps``."""
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    span = max(cfg.steps - cfg.warmup_steps, 1)
+    t = min((step - cfg.warmup_steps) / span, 1.0)
+    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
+
+
+def batch_for_step(batches: BatchSource, step: int, seed: int) -> Batch:
+    """The batch of ``step``: a seeded permutation per epoch of a sequence, or ``batches(step)``."""
+    if callable(batches):
+        return batches(step)
+    n = len(batches)
+    if n == 0:
+        raise ValueError("no training batches")
+    epoch, pos = divmod(step, n)
+    gen = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
+    return batches[int(torch.randperm(n, generator=gen)[pos])]
+
+
+@contextmanager
+def deterministic() -> Iterator[None]:
+    """Switch on ``torch.use_deterministic_algorithms`` for the block, restoring the previous settings.
+
+    Filling fresh tensors with NaN (a debugging aid of deterministic mode) is turned off: it costs
+    about a sixth of a CPU training step and changes no result.
+    """
+    import torch.utils.deterministic as det
+
+    before, fill_before = torch.are_deterministic_algorithms_enabled(), det.fill_uninitialized_memory
+    torch.use_deterministic_algorithms(True)
+    det.fill_uninitialized_memory = False
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before)
+        det.fill_uninitialized_memory = fill_before
+
+
+@contextmanager
+def _progress_bar(enabled: bool, total: int, done: int, name: str):
+    if not enabled:
+        yield None, None
+        return
+    console = Console(stderr=True)
+    with Progress(
+        TextColumn(f"[bold]{name}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[losses]}"),
+        TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False,
+    ) as bar:
+        yield bar, bar.add_task(name, total=total, completed=done, losses="")
+
+
+def train(
+    model: Model,
+    batches: BatchSource,
+    cfg: TrainConfig,
+    *,
+    work_dir: str | Path | None = None,
+    progress: bool = False,
+    on_step: Callable[[int, dict[str, float]], None] | None = None,
+    stop_after: int | None = None,
+) -> TrainResult:
+    """Train ``model`` in place for ``cfg.steps`` steps (resuming from ``work_dir``'s last good checkpoint).
+
+    ``batches``: a sequence of batches (visited in a seeded order) or ``step -> Batch``. ``work_dir``:
+    where checkpoints go every ``cfg.checkpoint_every`` steps and at the end (None = no checkpoints).
+    ``progress``: show a rich bar with the losses. ``on_step(step, parts)`` is called after every step.
+    ``stop_after``: stop after this many completed steps (a deliberate interruption, for tests and
+    time-boxed runs); the schedule still spans ``cfg.steps``. The model is left in eval mode.
+    """
+    model.train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start, resumed = 0, None
+    if work_dir is not None:
+        Path(work_dir).mkdir(parents=True, exist_ok=True)
+        ckpt = load_latest_checkpoint(work_dir, model)
+        if ckpt is not None:
+            model.load_state_dict(ckpt["model"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+            torch.set_rng_state(ckpt["torch_rng"])
+            start = resumed = int(ckpt["step"])
+    if resumed is None:
+        torch.manual_seed(cfg.seed)
+    end = cfg.steps if stop_after is None else min(cfg.steps, stop_after)
+    result = TrainResult(steps=start, resumed_from=resumed)
+    name = getattr(model, "kind", "model")
+    with deterministic(), _progress_bar(progress, cfg.steps, start, name) as (bar, task):
+        for step in range(start, end):
+            for group in optimizer.param_groups:
+                group["lr"] = cfg.lr * lr_factor(step, cfg)
+            loss, parts = model.training_loss(batch_for_step(batches, step, cfg.seed), step)
+            if not torch.isfinite(loss):
+                raise StageError(f"{name} loss is {float(loss)} (parts {parts})", where=f"{name} training step {step}",
+                                 fix="lower the learning rate or check the training labels for degenerate boxes")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimizer.step()
+            parts = {"loss": float(loss.detach()), **parts}
+            result.history.append(parts)
+            result.steps = step + 1
+            if on_step is not None:
+                on_step(step, parts)
+            if bar is not None:
+                fields = {}
+                if step == start or (step + 1) % max(cfg.log_every, 1) == 0:
+                    fields["losses"] = " ".join(f"{k}={v:.3f}" for k, v in parts.items())
+                bar.update(task, advance=1, **fields)
+            if work_dir is not None and (step + 1 == end or (step + 1) % max(cfg.checkpoint_every, 1) == 0):
+                save_checkpoint(work_dir, step + 1, model, optimizer, cfg.keep_checkpoints)
+    model.eval()
+    return result

@@ -1,0 +1,136 @@
+"""BEVOpen3D teacher: shapes, overfitting one batch, local refinement, inference API."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from labelfactory.classes import CLASS_INDEX
+from labelfactory.models import (
+    InputSpec, TeacherConfig, TrainConfig, build_model, collate, make_local_queries, make_sample, train,
+)
+from labelfactory.models.teacher import apply_correction, encode_correction
+from tests.models.toy import toy_scene
+
+CFG = TeacherConfig.tiny()
+C = CFG.num_classes
+
+
+def sample(seed, cfg=CFG, local=None, n=4):
+    frame, boxes, names, images, points = toy_scene(seed, frame_id=f"f{seed}", n=n)
+    queries = None if local is None else local(boxes, names)
+    return make_sample(frame, InputSpec.for_teacher(cfg), boxes, names, local=queries, images=images, points=points)
+
+
+def test_forward_shapes():
+    model = build_model(CFG, 0)
+    with_local = sample(0, local=lambda b, n: make_local_queries(b[:3] + 0.2, n[:3], b[:3], n[:3]))
+    batch = collate([with_local, sample(1)])
+    out = model(batch)
+    H, W = CFG.grid.shape
+    assert out.bev.shape == (2, CFG.bev_channels, H, W)
+    assert out.heatmap_logits.shape == (2, C, H, W)
+    assert out.global_.logits.shape == (2, CFG.num_queries, C)
+    assert out.global_.box_code.shape == (2, CFG.num_queries, 8)
+    assert out.local.logits.shape == (3, C) and out.local.correction.shape == (3, 8)
+    assert out.local.batch_index.tolist() == [0, 0, 0] and out.local.has_cells.all()
+    loss, parts = model.training_loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and {"heatmap", "global_cls", "global_box", "local_cls", "local_box"} <= set(parts)
+    assert all(p.grad is not None for p in model.image_encoder.parameters())
+
+
+def test_lidar_option_and_mlp_decoder():
+    cfg = TeacherConfig.tiny(lidar=True, decoder_kind="mlp")
+    model = build_model(cfg, 0)
+    batch = collate([sample(0, cfg)])
+    assert batch.points is not None
+    loss, _ = model.training_loss(batch)
+    assert torch.isfinite(loss)
+    with pytest.raises(ValueError, match="no points"):
+        model(collate([sample(0)]))
+
+
+def test_overfits_one_batch():
+    model = build_model(CFG, 0)
+    frame_sample = sample(0)
+    batch = collate([frame_sample])
+    result = train(model, [batch], TrainConfig(steps=60, lr=5e-3, warmup_steps=5))
+    losses = [h["loss"] for h in result.history]
+    assert np.mean(losses[-3:]) < 0.3 * np.mean(losses[:3])
+    assert result.history[-1]["heatmap"] < 0.5 * result.history[0]["heatmap"]
+    # Every object is found by a global detection of its class near its centre.
+    det = model.predict(batch)[0].detections
+    for box, label in zip(frame_sample.boxes, frame_sample.labels):
+        same = det.labels == label
+        assert same.any() and np.hypot(*(det.boxes[same, :2] - box[:2]).T).min() < 1.5
+
+
+def test_local_refinement_learns_a_constant_offset():
+    shift = np.array([0.6, -0.4, 0.2])
+    scale = np.array([0.8, 1.15, 1.0])
+
+    def gbs(gt, names):  # systematically wrong proposals: shifted, mis-sized, rotated by -0.25 rad
+        b = gt.copy()
+        b[:, :3] -= shift
+        b[:, 3:6] *= scale
+        b[:, 6] -= 0.25
+        return make_local_queries(b, names, gt, names)
+
+    cfg = TeacherConfig.tiny(lambda_rect=4.0)
+    batches = [collate([sample(2 * i, cfg, gbs), sample(2 * i + 1, cfg, gbs)]) for i in range(2)]
+    model = build_model(cfg, 0)
+    train(model, batches, TrainConfig(steps=60, lr=5e-3, warmup_steps=5))
+    held_out = collate([sample(100, cfg, gbs)])  # unseen positions, same offset
+    refined = model.refine(held_out)[0]
+    gt, before = held_out.boxes[0], held_out.local[0].boxes
+    centre_err = lambda b: np.abs(b[:, :2] - gt[:, :2]).mean()  # noqa: E731
+    size_err = lambda b: np.abs(np.log(b[:, 3:6] / gt[:, 3:6])).mean()  # noqa: E731
+    yaw_err = lambda b: np.abs(np.angle(np.exp(1j * (b[:, 6] - gt[:, 6])))).mean()  # noqa: E731
+    assert centre_err(refined.boxes) < 0.25 * centre_err(before)
+    assert size_err(refined.boxes) < 0.25 * size_err(before)
+    assert yaw_err(refined.boxes) < 0.25 * yaw_err(before)
+    assert refined.in_range.all() and refined.class_probs.shape == (4, C)
+    assert np.allclose(refined.scores, refined.class_probs[np.arange(4), refined.labels])
+
+
+def test_predict_api_and_out_of_range_proposals():
+    model = build_model(CFG, 0)
+    boxes = np.array([[2.0, 3.0, -1.0, 4.5, 1.9, 1.6, 0.1], [40.0, 0.0, -1.0, 4.5, 1.9, 1.6, 0.0]])
+    s0 = sample(0, local=lambda b, n: make_local_queries(boxes, ["bus", "car"]))
+    batch = collate([s0, sample(1)])
+    preds = model.predict(batch, num_proposals=5, score_threshold=0.0)
+    assert model.training  # predict() restores the mode it found
+    r = preds[0].refined
+    assert preds[1].refined is None
+    assert r.in_range.tolist() == [True, False]
+    np.testing.assert_array_equal(r.boxes[1], boxes[1])
+    assert r.scores[1] == 0 and r.class_probs[1].sum() == 0 and r.labels.tolist() == [CLASS_INDEX["bus"], CLASS_INDEX["car"]]
+    d = preds[0].detections
+    assert len(d) == CFG.num_queries and np.all(np.diff(d.scores) <= 0) and d.boxes.shape == (CFG.num_queries, 7)
+    assert np.all((d.scores >= 0) & (d.scores <= 1)) and np.isnan(d.velocity).all()
+    p = preds[0].proposals
+    assert len(p) == 5 and p.probs.shape == (5, C) and not p.probs.requires_grad
+    assert [len(x) for x in model.detect(batch, score_threshold=2.0)] == [0, 0]
+
+
+def test_correction_round_trip():
+    rng = np.random.default_rng(0)
+    boxes = np.c_[rng.uniform(-5, 5, (6, 3)), rng.uniform(0.5, 5, (6, 3)), rng.uniform(-np.pi, np.pi, 6)]
+    targets = np.c_[boxes[:, :3] + rng.normal(0, 0.5, (6, 3)), boxes[:, 3:6] * rng.uniform(0.7, 1.4, (6, 3)),
+                    rng.uniform(-np.pi, np.pi, 6)]
+    code = encode_correction(torch.from_numpy(boxes), torch.from_numpy(targets)).numpy()
+    back = apply_correction(boxes, code, max_log_scale=2.0)
+    np.testing.assert_allclose(back[:, :6], targets[:, :6], atol=1e-9)
+    np.testing.assert_allclose(np.cos(back[:, 6] - targets[:, 6]), 1.0, atol=1e-9)
+
+
+def test_unmatched_unseen_proposals_get_no_local_loss():
+    cfg = TeacherConfig.tiny(unseen_classes=("bus",))
+    model = build_model(cfg, 0)
+    box = np.array([[2.0, 3.0, -1.0, 10.0, 2.8, 3.2, 0.1]])
+    seen_fp = collate([sample(0, cfg, lambda b, n: make_local_queries(box, ["car"], np.full((1, 7), np.nan), [None]))])
+    unseen = collate([sample(0, cfg, lambda b, n: make_local_queries(box, ["bus"], np.full((1, 7), np.nan), [None]))])
+    assert model.training_loss(seen_fp)[1]["local_cls"] > 0  # a GBS false positive is pushed to background
+    assert model.training_loss(unseen)[1]["local_cls"] == 0
