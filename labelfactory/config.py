@@ -5,6 +5,7 @@ Layout of a config file::
     [run]        name, dir, shard_size, workers, scheduler, retries, on_error
     [dataset]    kind, root, version, ...            (labelfactory.data.adapters.DatasetConfig)
     [classes]    split = "novel4" | "novel7" | custom seen/unseen lists
+    [holdout]    val_fraction, seed: train/validation split by scene
     [<stage>]    one section per registered stage    (the stage's ``config_type``)
 
 Every section is a pydantic model with ``extra="forbid"``, so unknown or mistyped keys fail with a
@@ -22,7 +23,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, ValidationError, create_model
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from labelfactory.classes import Split, get_split
 from labelfactory.errors import ConfigError
@@ -57,7 +58,20 @@ class ClassesSection(Section):
         return get_split(self.split, self.seen, self.unseen)
 
 
-GLOBAL_SECTIONS = ("run", "dataset", "classes")
+class HoldoutSection(Section):
+    """Train/validation split by scene: a scene is held out when a stable hash of its id (and
+    ``seed``) falls below ``val_fraction``. Learning stages train on the rest; pool reports and the
+    ablation measure on held-out scenes only."""
+
+    val_fraction: float = Field(default=0.25, ge=0.0, lt=1.0)
+    seed: int = 0
+
+    def is_val(self, scene_id: str) -> bool:
+        digest = hashlib.sha256(f"{self.seed}:{scene_id}".encode()).digest()
+        return int.from_bytes(digest[:8], "big") / 2**64 < self.val_fraction
+
+
+GLOBAL_SECTIONS = ("run", "dataset", "classes", "holdout")
 
 
 def _config_model() -> type[BaseModel]:
@@ -68,6 +82,7 @@ def _config_model() -> type[BaseModel]:
         "run": (RunSection, RunSection()),
         "dataset": (DatasetConfig, DatasetConfig()),
         "classes": (ClassesSection, ClassesSection()),
+        "holdout": (HoldoutSection, HoldoutSection()),
     }
     for name, stage in all_stages().items():
         fields[name] = (stage.config_type, stage.config_type())
