@@ -7,7 +7,7 @@ import importlib
 from labelfactory.runtime.stage import Stage
 
 #: Stage modules in dependency order. Each defines ``STAGE: Stage``.
-STAGE_MODULES: tuple[str, ...] = ("ingest", "detect2d")
+STAGE_MODULES: tuple[str, ...] = ("ingest", "detect2d", "gbs", "discovery", "match")
 
 
 def all_stages() -> dict[str, Stage]:

@@ -25,6 +25,14 @@ def _stage_table(run_dir: Path, stage: str) -> pa.Table:
     return read_stage(path)
 
 
+def _wide_console():
+    """A console wide enough for the report tables even when stdout is not a terminal."""
+    from rich.console import Console
+
+    console = Console()
+    return console if console.is_terminal and console.width >= 160 else Console(width=180)
+
+
 def detector_name(run_dir: Path) -> str:
     """The detect2d backend of a run ('simulated', 'hf:<model>', ...), or 'not stated'."""
     try:
@@ -64,7 +72,7 @@ def report_stage(config, stage: str, out_dir: Path | None = None, title: str | N
         embed += render_frame(frame_from_row(rows[fid]), labels, out_dir / "_render", camera_scale=0.5)[:2]
     paths = write_report(report, out_dir, title or f"{stage} proposals vs GT", notes, detector=detector,
                          points=points, lidar2ego=lidar2ego, embed=embed)
-    print_report(report, title or f"{stage} proposals vs GT", notes)
+    print_report(report, title or f"{stage} proposals vs GT", notes, console=_wide_console())
     return paths
 
 
