@@ -313,7 +313,8 @@ class Runner:
                     first = result.failed_shards[0]
                     raise StageError(f"stage {name}: {len(result.failed_shards)} shard(s) failed; first: {first['message']}",
                                      where=f"{name}/{first['shard']}",
-                                     fix="see _failures.parquet in the run directory; fix the input or use --on-error skip")
+                                     fix=(first["fix"] + "; " if first["fix"] else "")
+                                     + "all failures are listed in _failures.parquet of the run directory")
                 (self.stage_dir(name) / "_SUCCESS").write_text(f"{time.time()}\n")
         failed = sum(r.failed_frames for r in results)
         if failed:
@@ -354,7 +355,8 @@ class Runner:
                         frame_id = getattr(out, "frame_id", "")
                         result.failed_shards.append({"shard": task.shard, "frame_id": frame_id,
                                                      "error": getattr(out, "error", "") or type(out).__name__,
-                                                     "message": str(out)})
+                                                     "message": getattr(out, "message", None) or repr(out),
+                                                     "fix": getattr(out, "fix", None) or ""})
                         self._write_shard_failure(stage, task.shard, result.failed_shards[-1])
                         bar.advance(failed=True)
                         if self.config.run.on_error == "fail" and getattr(self.executor, "name", "") == "serial":

@@ -112,14 +112,20 @@ def execute_map_shard(task: ShardTask) -> dict:
                 raise StageError(f"stage {stage.name} returned no table", where=f"frame {frame_id}")
             tables.append(out)
         except Exception as exc:  # noqa: BLE001 - recorded or re-raised with context below
-            message = str(exc) if isinstance(exc, LabelFactoryError) else f"{exc!r}\n{traceback.format_exc(limit=6)}"
+            if isinstance(exc, LabelFactoryError):
+                message = f"{exc.where}: {exc.message}" if exc.where else exc.message
+                fix = exc.fix
+            else:
+                message = f"{exc!r}\n{traceback.format_exc(limit=6)}"
+                fix = None
             if task.on_error == "skip":
-                failed.append({"frame_id": frame_id, "error": type(exc).__name__, "message": message})
+                failed.append({"frame_id": frame_id, "error": type(exc).__name__,
+                               "message": message + (f" (fix: {fix})" if fix else "")})
                 continue
             raise FrameFailed(
                 f"stage {stage.name} failed on frame {frame_id}: {message}",
                 where=f"{task.stage}/{task.shard}",
-                fix="fix the input named above, or rerun with --on-error skip to record it and continue",
+                fix=fix or "fix the input named above, or rerun with --on-error skip to record it and continue",
                 frame_id=frame_id,
                 error=type(exc).__name__,
             ) from None

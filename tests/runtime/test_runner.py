@@ -7,7 +7,7 @@ import typing
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 from labelfactory.errors import PartialRunError, StageError
 from labelfactory.runtime.runner import Runner
@@ -71,28 +71,28 @@ def test_shard_size_change_repartitions_without_stale_files(make_config, tmp_pat
     assert read_stage(d).num_rows == 12
 
 
-def _perturb(value, annotation):
-    """A different valid value for a config field."""
+def _perturb(value, annotation) -> list:
+    """Candidate different values for a config field (the test keeps the first valid one)."""
     origin = typing.get_origin(annotation)
     if origin is typing.Literal:
-        choices = [c for c in typing.get_args(annotation) if c != value]
-        return choices[0] if choices else None
+        return [c for c in typing.get_args(annotation) if c != value]
     if isinstance(value, bool):
-        return not value
+        return [not value]
     if isinstance(value, int):
-        return value + 1
+        return [value + 1, value - 1]
     if isinstance(value, float):
-        return value * 0.5 + 0.01 if value else 0.1
+        return [value * 0.5 + 0.01, value * 0.9, value * 1.5 + 0.01] if value else [0.1, 1.0]
     if isinstance(value, str):
-        return value + "_changed"
-    if isinstance(value, (list, tuple)):
-        return [*value, value[-1]] if value and isinstance(value[-1], (int, float, str)) else None
+        return [value + "_changed"]
+    if isinstance(value, (list, tuple)) and value:
+        if isinstance(value[0], (int, float)) and not isinstance(value[0], bool):
+            return [[v, *value[1:]] for v in _perturb(value[0], type(value[0]))]
+        if isinstance(value[-1], str):
+            return [[*value, value[-1]], list(value[:-1])]
     if isinstance(value, dict) and value:
         k = sorted(value)[0]
-        return {**value, k: _perturb(value[k], type(value[k]))} if _perturb(value[k], type(value[k])) is not None else None
-    if value is None:
-        return None
-    return None
+        return [{**value, k: v} for v in _perturb(value[k], type(value[k]))]
+    return []
 
 
 def _leaf_fields(model_type: type[BaseModel], prefix: tuple[str, ...] = ()):
@@ -122,9 +122,13 @@ def full_run(tiny_dataset, tmp_path_factory):
 
 
 def _replace(model: BaseModel, path: tuple[str, ...], value) -> BaseModel:
-    if len(path) == 1:
-        return model.model_copy(update={path[0]: value})
-    return model.model_copy(update={path[0]: _replace(getattr(model, path[0]), path[1:], value)})
+    """A validated copy of ``model`` with the leaf at ``path`` set to ``value``."""
+    data = model.model_dump()
+    node = data
+    for p in path[:-1]:
+        node = node[p]
+    node[path[-1]] = value
+    return type(model).model_validate(data)
 
 
 @pytest.mark.parametrize("stage_name,path,info", ALL_FIELDS, ids=[f"{s}.{'.'.join(p)}" for s, p, _ in ALL_FIELDS])
@@ -135,11 +139,18 @@ def test_config_field_invalidates_stage_and_downstream_only(full_run, stage_name
     current = getattr(cfg, stage_name)
     for p in path:
         current = getattr(current, p)
-    new = _perturb(current, info.annotation)
-    if new is None:
-        pytest.skip(f"no generic perturbation for {info.annotation}")
     changed = cfg.model_copy(deep=True)
-    setattr(changed, stage_name, _replace(getattr(changed, stage_name), path, new))
+    section = None
+    for candidate in _perturb(current, info.annotation):
+        try:
+            section = _replace(getattr(changed, stage_name), path, candidate)
+            break
+        except ValidationError:
+            continue
+    if section is None:
+        pytest.skip(f"no valid generic perturbation of {current!r} ({info.annotation})")
+    assert section != getattr(cfg, stage_name)
+    setattr(changed, stage_name, section)
     runner = Runner(changed)
     plans = runner.plan()
     affected = {stage_name, *runner.downstream(stage_name)}
