@@ -6,14 +6,19 @@ boxes (``cam_instances``). Rows, all in the same run:
 * ``fnp loop``: FnP's GBS with the per-candidate Python loop of the original code (one
   points-in-box call per candidate box) - the reference shape;
 * ``fnp``: the vectorised FnP GBS (all candidates of a detection in one points-in-boxes call,
-  candidate generation / projection batched over a camera's detections);
-* ``default``: our preset (ground estimation, visibility-checked search, cross-camera merge);
+  candidate generation / projection batched over a camera's detections), alone and as
+  ``lift_frame`` (+ the proposals table);
+* ``default``: our preset (ground estimation, visibility-checked search batched over the frame,
+  cross-camera merge), ``lift_frame``;
 * ``discovery``: class-agnostic multi-scale clustering.
 
-Each row runs the whole frame (camera projections and ground estimation included) ``--repeat``
-times and reports the best. Targets (issue): ``fnp`` at least 20x the loop and 500 detections/s.
+Each row runs the whole frame (camera projections and ground estimation included). The rows are
+timed in interleaved rounds (every round runs every row once, so load on a shared machine hits
+all of them alike) and the best of ``--repeat`` rounds is reported, with its ratio to the loop
+and to the vectorised FnP of the same run. Targets (issue): ``fnp`` at least 20x the loop and 500
+detections/s; ``default`` about GBS speed (0.06 s per frame, ~2x ``fnp``).
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/gbs.py [--data /work/shared/data/real] [--repeat 5]
+    OMP_NUM_THREADS=1 .venv/bin/python bench/gbs.py [--data /work/shared/data/real] [--repeat 7]
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ import pyarrow as pa  # noqa: E402
 
 from labelfactory.data.adapters import DatasetConfig, make_adapter  # noqa: E402
 from labelfactory.lifting import DiscoveryConfig, GBSConfig, discover_frame, lift_frame  # noqa: E402
-from labelfactory.lifting.frustum import camera_view  # noqa: E402
+from labelfactory.lifting.frustum import camera_view, point_columns  # noqa: E402
 from labelfactory.lifting.gbs_fnp import lift_camera  # noqa: E402
 from labelfactory.lifting.lift import DetectionRows  # noqa: E402
 from labelfactory.schemas import DETECTIONS_2D  # noqa: E402
@@ -43,27 +48,34 @@ def fnp_frame(points: np.ndarray, cameras, dets: pa.Table, cfg: GBSConfig, loop:
     """FnP GBS over a frame through the vectorised or the per-candidate search; returns the number
     of proposals (same pre-processing for both)."""
     rows = DetectionRows(dets, cameras, cfg.score_threshold, cfg.nms_2d_iou)
+    pts = np.ascontiguousarray(points[:, :3], dtype=np.float64)
+    columns = point_columns(pts)
     kept = 0
     for cam, idx in rows.by_camera():
-        view = camera_view(points, cam)
+        view = camera_view(pts, cam, columns=columns)
         priors = np.array([cfg.prior(c) for c in rows.class_name[idx]], dtype=np.float64)
         kept += sum(r is not None for r in lift_camera(view, rows.rect[idx], priors, cfg.fnp, loop=loop))
     return kept
 
 
-def best_time(fn, repeat: int) -> float:
-    best = np.inf
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
+def interleaved_best(fns: dict[str, callable], repeat: int, slow: set[str]) -> dict[str, float]:
+    """Best wall time (s) of every function over ``repeat`` interleaved rounds; the ``slow`` ones
+    run in every other round only."""
+    best = {name: np.inf for name in fns}
+    for r in range(repeat):
+        for name, fn in fns.items():
+            if name in slow and r % 2:
+                continue
+            start = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - start)
     return best
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder holding nuscenes_demo/")
-    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--repeat", type=int, default=7)
     args = parser.parse_args()
 
     adapter = make_adapter(DatasetConfig(kind="nuscenes-info", root=str(args.data / "nuscenes_demo")))
@@ -76,33 +88,46 @@ def main() -> int:
     dets = pa.Table.from_pylist(rows, schema=DETECTIONS_2D)
     n = dets.num_rows
     fnp_cfg = GBSConfig(preset="fnp", nms_2d_iou=1.0)
+    cfg = GBSConfig()
+    dcfg = DiscoveryConfig()
 
-    results = []
     kept_loop = fnp_frame(points, frame.cameras, dets, fnp_cfg, loop=True)
     kept_fast = fnp_frame(points, frame.cameras, dets, fnp_cfg, loop=False)
     if kept_loop != kept_fast:
         print(f"loop and vectorised FnP disagree: {kept_loop} vs {kept_fast} proposals", file=sys.stderr)
         return 1
-    t_loop = best_time(lambda: fnp_frame(points, frame.cameras, dets, fnp_cfg, loop=True), max(1, args.repeat // 2))
-    results.append(("fnp loop (reference)", t_loop, kept_loop))
-    results.append(("fnp (vectorised)", best_time(lambda: fnp_frame(points, frame.cameras, dets, fnp_cfg, loop=False), args.repeat), kept_fast))
-    t = best_time(lambda: lift_frame(points, frame.cameras, dets, fnp_cfg), args.repeat)
-    results.append(("fnp lift_frame (+ table)", t, lift_frame(points, frame.cameras, dets, fnp_cfg).num_rows))
-    cfg = GBSConfig()
-    t = best_time(lambda: lift_frame(points, frame.cameras, dets, cfg, lidar2ego=frame.lidar2ego), args.repeat)
-    results.append(("default lift_frame", t, lift_frame(points, frame.cameras, dets, cfg, lidar2ego=frame.lidar2ego).num_rows))
-    dcfg = DiscoveryConfig()
-    t = best_time(lambda: discover_frame(points, frame.cameras, dets, dcfg), args.repeat)
-    results.append(("discovery", t, discover_frame(points, frame.cameras, dets, dcfg).num_rows))
+    fns = {
+        "fnp loop (reference)": lambda: fnp_frame(points, frame.cameras, dets, fnp_cfg, loop=True),
+        "fnp (vectorised)": lambda: fnp_frame(points, frame.cameras, dets, fnp_cfg, loop=False),
+        "fnp lift_frame (+ table)": lambda: lift_frame(points, frame.cameras, dets, fnp_cfg),
+        "default lift_frame": lambda: lift_frame(points, frame.cameras, dets, cfg, lidar2ego=frame.lidar2ego),
+        "discovery": lambda: discover_frame(points, frame.cameras, dets, dcfg),
+    }
+    kept = {
+        "fnp loop (reference)": kept_loop,
+        "fnp (vectorised)": kept_fast,
+        "fnp lift_frame (+ table)": lift_frame(points, frame.cameras, dets, fnp_cfg).num_rows,
+        "default lift_frame": lift_frame(points, frame.cameras, dets, cfg, lidar2ego=frame.lidar2ego).num_rows,
+        "discovery": discover_frame(points, frame.cameras, dets, dcfg).num_rows,
+    }
+    best = interleaved_best(fns, args.repeat, slow={"fnp loop (reference)"})
+    t_loop, t_fnp = best["fnp loop (reference)"], best["fnp lift_frame (+ table)"]
 
     print(f"nuScenes demo keyframe {fid[:8]}: {points.shape[0]} returns, {len(frame.cameras)} cameras, "
-          f"{n} detections (cam_instances); one core, best of {args.repeat}")
-    print(f"{'method':26s} {'s/frame':>9s} {'frames/s':>9s} {'dets/s':>9s} {'vs loop':>8s} {'proposals':>10s}")
-    for name, secs, kept in results:
-        print(f"{name:26s} {secs:9.4f} {1.0 / secs:9.1f} {n / secs:9.0f} {t_loop / secs:7.1f}x {kept:10d}")
-    fast = results[1][1]
+          f"{n} detections (cam_instances); one core, best of {args.repeat} interleaved rounds")
+    print()
+    print("| method | s/frame | frames/s | dets/s | vs loop | vs fnp | proposals |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for name, secs in best.items():
+        print(f"| {name} | {secs:.4f} | {1.0 / secs:.1f} | {n / secs:.0f} | {t_loop / secs:.1f}x | "
+              f"{secs / t_fnp:.2f} | {kept[name]} |")
+    print()
+    fast = best["fnp (vectorised)"]
     ok = t_loop / fast >= 20 and n / fast >= 500
-    print(f"targets (fnp >= 20x loop and >= 500 dets/s): {'met' if ok else 'NOT met'}")
+    print(f"fnp targets (>= 20x loop and >= 500 dets/s): {'met' if ok else 'NOT met'}")
+    d = best["default lift_frame"]
+    print(f"default: {d:.3f} s/frame = {d / t_fnp:.2f}x fnp lift_frame "
+          f"(target 0.06 s/frame, the issue's GBS speed): {'met' if d <= 0.06 else 'NOT met'}")
     return 0
 
 

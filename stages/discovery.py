@@ -6,6 +6,9 @@ frustum the non-ground LiDAR returns are clustered at several proximity threshol
 extent) scored by objectness (projected fit to the 2D box, share of the frustum's returns), and
 the scales are merged by 3D NMS. No size prior, no class knowledge: an extra proposal source,
 measured separately from ``gbs`` (``method = "discovery"``).
+
+Version 2: the shared ground estimate sorts its cells with one float key (ties in a cell's
+lowest returns may resolve differently).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ def run_frame(ctx: FrameContext) -> pa.Table:
 
 STAGE = Stage(
     name="discovery",
-    version="1",
+    version="2",
     kind="map",
     config_type=DiscoveryConfig,
     inputs=("ingest", "detect2d"),

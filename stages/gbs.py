@@ -7,7 +7,13 @@ geometric score, combined score, box and the number of LiDAR points inside. ``gb
   (:mod:`labelfactory.lifting.gbs_fnp`);
 * ``default``: ours - ground-aware, visibility-checked coarse-to-fine search with a heading cue,
   cross-camera merging and low-score boxes for detections without LiDAR support
-  (:mod:`labelfactory.lifting.gbs_default`).
+  (:mod:`labelfactory.lifting.gbs_default`); every detection of a frame is searched in one
+  batch (about 2.5x the time of ``fnp``, see ``bench/gbs.py``).
+
+Version 2: the default preset's search runs batched over the frame, ranks exploratory moves by a
+cheap estimate of its objective (accepted moves stay exact), seeds its depth sweep coarse to
+fine, keeps a cross-camera group to one detection per camera and picks the group's best
+per-camera box instead of a joint re-search; ``fnp`` is unchanged.
 
 Size priors come from ``gbs.size_priors`` (common-knowledge figures by default; FnP's nuScenes
 means for ``fnp``), never from the data's unseen classes.
@@ -30,7 +36,7 @@ def run_frame(ctx: FrameContext) -> pa.Table:
 
 STAGE = Stage(
     name="gbs",
-    version="1",
+    version="2",
     kind="map",
     config_type=GBSConfig,
     inputs=("ingest", "detect2d"),

@@ -9,7 +9,11 @@ box of its class by BEV centre distance if closer than the threshold. Printed pe
 over *all* GT boxes with their match at 2 m (0 when unmatched - the yardstick's convention);
 ``IoU|m`` the same over matched boxes only; ``ctr``, ``size``, ``yaw`` mean BEV centre error (m),
 nuScenes scale error (1 - aligned IoU) and heading error (rad, 2 pi period) of the 2 m matches;
-``t/frame`` wall time of one lifting call (ground estimation included), one core.
+``yaw|pi`` the heading error modulo pi (the box axis: what LiDAR geometry can tell) and
+``flip`` the share of 2 m matches whose axis is right (error modulo pi below pi / 4) but whose
+heading points backwards (the front / back choice, which the lifting makes from the ego's
+forward direction only); ``t/frame`` wall time of one lifting call (ground estimation
+included), best of ``--repeat``, one core.
 
     OMP_NUM_THREADS=1 .venv/bin/python tools/measure_real_lifting.py [--data /work/shared/data/real]
 """
@@ -67,24 +71,28 @@ class Tally:
     centre: list[float] = field(default_factory=list)
     size: list[float] = field(default_factory=list)
     yaw: list[float] = field(default_factory=list)
+    yaw_pi: list[float] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
 
     def add(self, other: "Tally") -> None:
         self.n_gt += other.n_gt
         for t in THRESHOLDS:
             self.hits[t] += other.hits[t]
-        for name in ("ious", "centre", "size", "yaw", "seconds"):
+        for name in ("ious", "centre", "size", "yaw", "yaw_pi", "seconds"):
             getattr(self, name).extend(getattr(other, name))
 
     def line(self, label: str) -> str:
         rec = " ".join(f"{self.hits[t] / max(self.n_gt, 1):.3f}" for t in THRESHOLDS)
         iou_all = sum(self.ious) / max(self.n_gt, 1)
         mean = lambda v: float(np.mean(v)) if v else float("nan")  # noqa: E731
+        axis_ok = [y for y, p in zip(self.yaw, self.yaw_pi) if p < np.pi / 4]
+        flip = float(np.mean([y > np.pi / 2 for y in axis_ok])) if axis_ok else float("nan")
         return (f"{label:34s} {self.n_gt:4d}  {rec}  {iou_all:.3f}  {mean(self.ious):.3f}  "
-                f"{mean(self.centre):.2f}  {mean(self.size):.2f}  {mean(self.yaw):.2f}  {mean(self.seconds):7.3f}")
+                f"{mean(self.centre):.2f}  {mean(self.size):.2f}  {mean(self.yaw):.2f}  {mean(self.yaw_pi):.2f}    "
+                f"{flip:.2f}  {mean(self.seconds):7.3f}")
 
 
-HEADER = (f"{'setting':34s} {'GT':>4s}  R@0.5 R@1   R@2   R@4    IoU    IoU|m  ctr   size  yaw   t/frame")
+HEADER = (f"{'setting':34s} {'GT':>4s}  R@0.5 R@1   R@2   R@4    IoU    IoU|m  ctr   size  yaw   yaw|pi  flip  t/frame")
 
 
 def evaluate(frame: Frame, props: pa.Table) -> Tally:
@@ -114,6 +122,7 @@ def evaluate(frame: Frame, props: pa.Table) -> Tally:
                     tally.size.append(float(1.0 - inter / (np.prod(g[3:6]) + np.prod(b[3:6]) - inter)))
                     dyaw = (b[6] - g[6] + np.pi) % (2 * np.pi) - np.pi
                     tally.yaw.append(float(abs(dyaw)))
+                    tally.yaw_pi.append(float(abs((b[6] - g[6] + np.pi / 2) % np.pi - np.pi / 2)))
     return tally
 
 

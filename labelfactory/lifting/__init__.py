@@ -7,7 +7,9 @@
   clustering inside each 2D box's frustum (OP3Det-style).
 
 Modules: :mod:`.frustum` (camera geometry), :mod:`.ground`, :mod:`.scoring` (evidence terms),
-:mod:`.gbs_fnp`, :mod:`.gbs_default`, :mod:`.merge`, :mod:`.discovery`, :mod:`.config`.
+:mod:`.evidence` (a camera's detections' returns), :mod:`.objective` (the default preset's
+batched objective), :mod:`.gbs_fnp`, :mod:`.gbs_default`, :mod:`.merge`, :mod:`.discovery`,
+:mod:`.config`.
 """
 
 from labelfactory.lifting.config import DiscoveryConfig, GBSConfig

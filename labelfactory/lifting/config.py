@@ -68,7 +68,8 @@ class GBSConfig(Section):
     #: class-wise, per-camera 2D NMS IoU threshold before lifting (>= 1 disables it).
     nms_2d_iou: float = Field(1.0, ge=0.0, le=1.0)
     #: merge same-class proposals of different cameras (BEV IoU above ``merge_bev_iou`` or
-    #: centres closer than ``merge_distance`` m) into one jointly fitted box.
+    #: centres closer than ``merge_distance`` m; at most one per camera) into one box: the
+    #: per-camera box that best explains all their 2D boxes and returns.
     merge_cameras: bool = True
     merge_bev_iou: float = Field(0.1, ge=0.0, le=1.0)
     merge_distance: float = Field(1.0, ge=0.0)

@@ -35,7 +35,7 @@ from labelfactory.errors import DataError
 from labelfactory.geometry.iou import iou_2d
 from labelfactory.geometry.nms import nms_bev
 from labelfactory.lifting.config import DiscoveryConfig
-from labelfactory.lifting.frustum import camera_view
+from labelfactory.lifting.frustum import camera_view, point_columns
 from labelfactory.lifting.ground import GroundModel, estimate_ground
 from labelfactory.lifting.lift import DetectionRows, proposals_table
 from labelfactory.lifting.scoring import projected_rects
@@ -140,8 +140,9 @@ def discover_frame(
         return proposals_table([], pts, rows.frame_id, "discovery")
     ground = ground if ground is not None else estimate_ground(pts, cfg.ground)
     out: list[dict] = []
+    columns = point_columns(pts)
     for cam, idx in rows.by_camera():
-        view = camera_view(pts, cam, min_depth=cfg.min_depth)
+        view = camera_view(pts, cam, min_depth=cfg.min_depth, columns=columns)
         non_ground = ground.height_above(view.xyz) >= ground.tolerance
         for i in idx:
             mask = view.in_rect(rows.rect[i]) & non_ground

@@ -135,17 +135,37 @@ class CameraView:
         return (u >= x1) & (u < x2) & (v >= y1) & (v < y2)
 
 
-def camera_view(points: np.ndarray, camera: Camera, min_depth: float = FNP_DEPTH_EPS) -> CameraView:
+def camera_view(points: np.ndarray, camera: Camera, min_depth: float = FNP_DEPTH_EPS,
+                columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> CameraView:
     """Project the frame ``points`` (P, >=3) into ``camera``; keep in-image points deeper than
-    ``min_depth`` (FnP keeps every point whose clamped projection is in the image)."""
+    ``min_depth`` (FnP keeps every point whose clamped projection is in the image).
+
+    ``columns``: the frame's x, y, z as contiguous (P,) arrays (:func:`point_columns`), when
+    several cameras project the same sweep (saves strided passes over it)."""
     xyz = np.asarray(points, dtype=np.float64)[:, :3]
+    px, py, pz = columns if columns is not None else point_columns(xyz)
     m = camera.lidar2cam
-    z = m[2, 0] * xyz[:, 0] + m[2, 1] * xyz[:, 1] + m[2, 2] * xyz[:, 2] + m[2, 3]
+    z = m[2, 0] * px + m[2, 1] * py + m[2, 2] * pz + m[2, 3]
     index = np.flatnonzero(z > min_depth)  # cheap pre-filter: only points in front are projected
-    uv, depth = lidar_to_pixels(xyz[index], camera)
-    keep = (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
-    index, uv, depth = index[keep], uv[keep], depth[keep]
-    return CameraView(camera, index, uv, depth, xyz[index], pixel_to_lidar_matrix(camera))
+    # lidar_to_pixels on the front points, written on the columns (same expressions: same bits).
+    x, y, cz = px[index], py[index], pz[index]
+    cx = m[0, 0] * x + m[0, 1] * y + m[0, 2] * cz + m[0, 3]
+    cy = m[1, 0] * x + m[1, 1] * y + m[1, 2] * cz + m[1, 3]
+    cz = z[index]
+    K = camera.K
+    depth = np.maximum(cz, FNP_DEPTH_EPS)
+    u = (K[0, 0] * cx + K[0, 1] * cy + K[0, 2] * cz) / depth
+    v = (K[1, 0] * cx + K[1, 1] * cy + K[1, 2] * cz) / depth
+    keep = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    index = index[keep]
+    uv = np.stack([u[keep], v[keep]], axis=-1)
+    return CameraView(camera, index, uv, depth[keep], xyz[index], pixel_to_lidar_matrix(camera))
+
+
+def point_columns(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, y, z of points (P, >=3) as three contiguous float64 (P,) arrays."""
+    pts = np.asarray(points, dtype=np.float64)
+    return tuple(np.ascontiguousarray(pts[:, a]) for a in range(3))
 
 
 # Corner template of FnP's ``get_cam_frustum`` in (u, v, depth) half-extent units.

@@ -11,23 +11,39 @@ It fixes the weaknesses of FnP's GBS listed in ``algorithms.md`` §1.8 / §2:
   *through* the box, or sits in front of it on a ray that continues into it (a 2D detection sees
   its object as the front-most surface in its box);
 * **shared returns**: a return inside k 2D boxes of its camera counts 1/k, so neighbours with
-  overlapping boxes (rows of barriers, groups of pedestrians) do not claim each other's returns;
-* **search**: seeds from (a) a depth x yaw sweep along the ray through the 2D box centre scored by
-  the projected IoU alone (a far object between scan lines still gets a box) and (b) the largest
-  depth clusters of the support, placed by an L-shape rule (sensor-facing faces on the cluster's
-  extremes) for a few yaws and the cluster's L-shape-fit yaw (closeness criterion). The best distinct seeds
-  are refined by a batched pattern search over (radial, lateral, yaw, l, w, h scales) with
-  halving steps; all detections of a camera are searched together;
-* **objective** ``J = w_iou IoU + w_fit sum(w_p gain_p) / (sum w_p + support_prior) - w_size
-  sum(log(scale)^2)`` with the IoU of the box's image rectangle (silhouette clipped to the image)
-  and the 2D box;
+  overlapping boxes (rows of barriers, groups of pedestrians) do not claim each other's returns
+  (:mod:`labelfactory.lifting.evidence`);
+* **search** (all objects of a frame in one batch: every stage is one vectorised call, never a
+  loop over detections or cameras):
+
+  1. *seeds*: (a) a coarse-to-fine depth sweep along the ray through the 2D box centre, scored by
+     the projected IoU alone (a far object between scan lines still gets a box):
+     ``depth_sweep_steps`` geometric depths x ``sweep_yaws`` yaws, then ``sweep_refine_levels``
+     bisections of the best depth per yaw; (b) the largest depth clusters of the support, placed
+     by an L-shape rule (sensor-facing faces on the cluster's extremes) for ``seed_yaws`` yaws and
+     the cluster's L-shape-fit yaw and its perpendicular (closeness criterion);
+  2. *selection*: the ``top_seeds`` best distinct seeds of every object;
+  3. *refinement*: a pattern search over (radial, lateral, yaw, l, w, h scales) with halving
+     steps; after ``prune_after`` rounds only each object's best seed goes on. The 12
+     exploratory moves of a seed are ranked by a cheap estimate of ``J``
+     (:meth:`~labelfactory.lifting.objective.Objective.cheap`: ``lite_points`` /
+     ``lite_ground_points`` returns, unclipped image rectangles); only the proposed move (the
+     best single move and the combination of the improving ones) is scored exactly, and ``J``
+     never decreases;
+
+* **objective** (:mod:`labelfactory.lifting.objective`) ``J = w_iou IoU + w_fit sum(w_p gain_p)
+  / (sum w_p + support_prior) - w_size sum(log(scale)^2)`` with the IoU of the box's image
+  rectangle (silhouette clipped to the image) and the 2D box;
 * **cross-camera merging** (:mod:`labelfactory.lifting.merge`): same-class boxes of different
-  cameras that overlap are refitted as one object (IoU averaged over both 2D boxes, union of the
-  returns);
+  cameras that overlap (at most one per camera) become one object: of the per-camera boxes the
+  one that best explains all its 2D boxes and the union of the returns wins (refined further for
+  ``joint_rounds`` rounds);
 * **heading**: LiDAR geometry fixes yaw only modulo pi (a box and its half-turn are the same
   box); the heading over the full turn is the one closer to the ego's forward direction (most
   traffic moves along the ego's road axis: right for same-direction traffic, off by pi for
-  oncoming traffic - which 3D IoU and centre distance do not see, nuScenes' AOE does);
+  oncoming traffic and a coin flip for objects across the road axis - which 3D IoU and centre
+  distance do not see, nuScenes' AOE does; no cheap geometric cue tells a box's front from its
+  back, see ``tools/measure_real_lifting.py``);
 * **empty detections**: a detection without support keeps its geometric box, its score scaled
   by ``empty_score_scale`` (``keep_empty=False`` drops it instead);
 * **score** ``= score_2d * (1 - geo_weight + geo_weight * score_geo)``, ``score_geo = (IoU +
@@ -36,17 +52,17 @@ It fixes the weaknesses of FnP's GBS listed in ``algorithms.md`` §1.8 / §2:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from labelfactory.data.frame import Camera
 from labelfactory.geometry.boxes import normalize_yaw
-from labelfactory.geometry.iou import iou_2d_paired
-from labelfactory.lifting.frustum import CameraView, camera_centre, pixel_rays
+from labelfactory.geometry.projection import MIN_DEPTH
+from labelfactory.lifting.evidence import Evidence
+from labelfactory.lifting.frustum import camera_centre, pixel_rays
 from labelfactory.lifting.ground import GroundModel
-from labelfactory.lifting.scoring import inside, projected_rects, visibility_gain
+from labelfactory.lifting.objective import Objective
 
 
 class SearchParams(BaseModel):
@@ -60,24 +76,32 @@ class SearchParams(BaseModel):
     ground_tolerance: float = Field(0.2, ge=0)
     #: support returns must be lower than prior height + this above the ground (no canopies).
     max_height_above_prior: float = Field(1.0, ge=0)
-    #: geometric seeds: ``depth_sweep_steps`` geometric depths in ``[min_depth, max_depth]`` x
-    #: ``sweep_yaws`` yaws in [0, pi), best projected IoU per yaw.
+    #: geometric seeds: ``depth_sweep_steps`` geometric depths from where the prior box is wholly
+    #: in front of the camera to ``max_depth``, x ``sweep_yaws`` yaws in [0, pi); per yaw the best
+    #: depth by projected IoU, bisected ``sweep_refine_levels`` times (in log depth).
     max_depth: float = Field(90.0, gt=0)
-    depth_sweep_steps: int = Field(40, ge=2)
+    depth_sweep_steps: int = Field(12, ge=2)
+    sweep_refine_levels: int = Field(3, ge=0)
     sweep_yaws: int = Field(4, ge=1)
+    #: the sweep also seeds boxes this fraction nearer and farther than its best depth.
+    sweep_spread: float = Field(0.1, ge=0)
     #: point seeds: the ``max_clusters`` largest depth clusters x ``seed_yaws`` yaws (+ the
-    #: cluster's L-shape-fit yaw and its perpendicular). Clusters split where sorted depths jump by more than
-    #: ``cluster_gap + cluster_gap_rel * depth``.
+    #: cluster's L-shape-fit yaw and its perpendicular). Clusters split where sorted depths jump by
+    #: more than ``cluster_gap + cluster_gap_rel * depth``.
     seed_yaws: int = Field(4, ge=1)
     max_clusters: int = Field(3, ge=0)
     cluster_gap: float = Field(0.6, gt=0)
     cluster_gap_rel: float = Field(0.04, ge=0)
     #: refinement: the ``top_seeds`` best distinct seeds (within ``seed_margin`` of the best J),
-    #: ``refine_rounds`` pattern-search rounds
-    #: with initial steps (radial steps are multiplied by max(1, range / 20 m)).
+    #: ``refine_rounds`` pattern-search rounds, the first ``prune_after`` on every selected seed,
+    #: the rest on each object's best; initial steps below (radial steps are multiplied by
+    #: max(1, range / 20 m)). A cross-camera group keeps its best per-camera box, refined for
+    #: ``joint_rounds`` more rounds.
     top_seeds: int = Field(3, ge=1)
     seed_margin: float = Field(0.5, ge=0)
     refine_rounds: int = Field(6, ge=0)
+    prune_after: int = Field(1, ge=0)
+    joint_rounds: int = Field(0, ge=0)
     step_radial: float = Field(0.8, gt=0)
     step_lateral: float = Field(0.4, gt=0)
     step_yaw: float = Field(float(np.pi / 12), gt=0)
@@ -107,40 +131,12 @@ class SearchParams(BaseModel):
     voxel: float = Field(0.1, gt=0)
     max_points: int = Field(64, ge=1)
     max_ground_points: int = Field(32, ge=1)
-
-
-@dataclass
-class View:
-    """One (camera, 2D box) constraint of an object; ``rect`` (4,) pixels, clipped to the image."""
-
-    camera: Camera
-    rect: np.ndarray
-
-
-@dataclass
-class Evidence:
-    """Everything the objective needs for one object.
-
-    ``support`` (n, 3): non-ground in-frustum returns (the object's, and possibly occluders' or
-    background's) with ``support_weight`` (n,); ``ground_pts`` (g, 3): in-frustum ground returns;
-    ``clusters``: row indices into ``support`` of its depth clusters, largest first; ``prior``
-    (3,) the class size (l, w, h).
-    """
-
-    views: list[View]
-    prior: np.ndarray
-    support: np.ndarray
-    support_weight: np.ndarray
-    ground_pts: np.ndarray
-    clusters: list[np.ndarray] = field(default_factory=list)
-
-    def merged(self, other: "Evidence") -> "Evidence":
-        """Evidence of the same object seen in two cameras (views and points united)."""
-        support, idx = np.unique(np.concatenate([self.support, other.support]), axis=0, return_index=True)
-        weight = np.concatenate([self.support_weight, other.support_weight])[idx]
-        ground_pts = np.concatenate([self.ground_pts, other.ground_pts])
-        ground_pts = np.unique(ground_pts, axis=0) if ground_pts.shape[0] else ground_pts
-        return Evidence(self.views + other.views, self.prior, support, weight, ground_pts)
+    #: exploratory moves are ranked by an estimate of ``J`` from at most this many support and
+    #: ground returns per object (``Objective.cheap``); accepted moves use the exact ``J``.
+    lite_points: int = Field(24, ge=1)
+    lite_ground_points: int = Field(8, ge=0)
+    #: rank the seeds by that estimate too (the selected ones are then scored exactly).
+    cheap_selection: bool = True
 
 
 @dataclass(frozen=True)
@@ -157,169 +153,7 @@ class DefaultResult:
     score_geo: float
 
 
-def voxel_subsample(points: np.ndarray, voxel: float, limit: int) -> np.ndarray:
-    """Row indices of a deterministic spatial subsample of ``points`` (n, 3): the first point of
-    every ``voxel``-metre cell, then at most ``limit`` of those, evenly spaced in cell order."""
-    if points.shape[0] == 0:
-        return np.zeros(0, dtype=np.int64)
-    cells = np.floor(points / voxel).astype(np.int64)
-    _, first = np.unique(cells, axis=0, return_index=True)
-    first = np.sort(first)
-    if first.size > limit:
-        first = first[np.linspace(0, first.size - 1, limit).astype(np.int64)]
-    return first
-
-
-def depth_clusters(depth: np.ndarray, params: SearchParams) -> list[np.ndarray]:
-    """1D clusters of camera depths ``(n,)``: split where consecutive sorted depths differ by more
-    than ``cluster_gap + cluster_gap_rel * depth``. Returns index arrays, nearest cluster first."""
-    if depth.size == 0:
-        return []
-    order = np.argsort(depth, kind="stable")
-    d = depth[order]
-    cuts = np.flatnonzero(np.diff(d) > params.cluster_gap + params.cluster_gap_rel * d[:-1]) + 1
-    return np.split(order, cuts)
-
-
-def gather_evidence(
-    view: CameraView,
-    rect: np.ndarray,
-    prior: np.ndarray,
-    height: np.ndarray,
-    params: SearchParams,
-    share: np.ndarray | None = None,
-) -> Evidence:
-    """Frustum returns of one detection, split into support / ground sets and depth clusters.
-
-    ``height`` (Q,): height above ground of every point of ``view``; ``share`` (Q,): how many
-    detections of this camera contain each point's pixel (a return in k boxes counts 1/k as
-    support: neighbours with overlapping boxes do not double-count each other's returns).
-    """
-    mask = view.in_rect(rect)
-    hag = height[mask]
-    pts = view.xyz[mask]
-    depth = view.depth[mask]
-    near_ok = depth >= params.min_depth
-    support = (hag >= params.ground_tolerance) & (hag <= prior[2] + params.max_height_above_prior) & near_ok
-    is_ground = (hag < params.ground_tolerance) & near_ok
-    weight = np.ones(pts.shape[0]) if share is None else 1.0 / np.maximum(share[mask], 1)
-    keep = voxel_subsample(pts[support], params.voxel, params.max_points)
-    sup_pts, sup_depth, sup_w = pts[support][keep], depth[support][keep], weight[support][keep]
-    clusters = sorted(depth_clusters(sup_depth, params), key=lambda c: -c.size)
-    ground_pts = pts[is_ground][voxel_subsample(pts[is_ground], params.voxel, params.max_ground_points)]
-    view_ = View(view.camera, np.asarray(rect, dtype=np.float64))
-    return Evidence([view_], np.asarray(prior, dtype=np.float64), sup_pts, sup_w, ground_pts, clusters)
-
-
-def _pad(arrays: list[np.ndarray], weights: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Stack point sets (n_i, 3) into (N, P, 3) with weights (N, P); padding has weight 0."""
-    width = max(1, max(a.shape[0] for a in arrays))
-    pts = np.zeros((len(arrays), width, 3))
-    w = np.zeros((len(arrays), width))
-    for i, (a, wa) in enumerate(zip(arrays, weights)):
-        pts[i, : a.shape[0]] = a
-        w[i, : a.shape[0]] = wa
-    return pts, w
-
-
-class Objective:
-    """Vectorised objective ``J`` of candidate boxes, each owned by one of several objects.
-
-    ``J = w_iou * IoU + w_fit * sum_p w_p gain_p / (sum_p w_p + support_prior) - w_size * size``:
-    the IoU of the box's image rectangle with its object's 2D box(es) (mean over views), the
-    visibility gain of the object's support returns (:func:`scoring.visibility_gain`; ground
-    returns, tested against the box raised by ``clearance``, can only refute), and the squared
-    log deviation of the size from the prior. Candidates are scored in chunks of at most
-    ``chunk x 64`` candidate-point pairs, grouped by their owner's point count (the per-object
-    point sets are padded only to the largest of their chunk).
-    """
-
-    chunk = 2048
-
-    def __init__(self, evidences: list[Evidence], ground: GroundModel, params: SearchParams):
-        self.evs, self.ground, self.p = evidences, ground, params
-        self.priors = np.stack([ev.prior for ev in evidences])
-        self.support, self.support_w = _pad([ev.support for ev in evidences], [ev.support_weight for ev in evidences])
-        self.ground_pts, self.ground_w = _pad([ev.ground_pts for ev in evidences],
-                                              [np.ones(ev.ground_pts.shape[0]) for ev in evidences])
-        self.norm = self.support_w.sum(axis=1) + params.support_prior
-        self.n_support = np.array([ev.support.shape[0] for ev in evidences])
-        self.n_ground = np.array([ev.ground_pts.shape[0] for ev in evidences])
-        # Views grouped by camera: camera name -> (camera, owners, rects).
-        self.cameras: dict[str, tuple[Camera, list[int], list[np.ndarray]]] = {}
-        for k, ev in enumerate(evidences):
-            for v in ev.views:
-                entry = self.cameras.setdefault(v.camera.name, (v.camera, [], []))
-                entry[1].append(k)
-                entry[2].append(v.rect)
-        self.n_views = np.array([len(ev.views) for ev in evidences], dtype=np.float64)
-
-    def place(self, owner: np.ndarray, xy: np.ndarray, yaw: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
-        """Boxes (M, 7) resting on the ground from BEV centres (M, 2), yaws (M,) and per-axis
-        scales (M, 3) of their owner's prior (None: the prior)."""
-        boxes = np.empty((xy.shape[0], 7))
-        boxes[:, :2] = xy
-        boxes[:, 3:6] = self.priors[owner] * (1.0 if scale is None else scale)
-        boxes[:, 2] = self.ground.height_at(xy) + boxes[:, 5] / 2.0
-        boxes[:, 6] = yaw
-        return boxes
-
-    def iou(self, owner: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-        """Projected IoU with the owner's 2D boxes, averaged over its views, (M,)."""
-        total = np.zeros(boxes.shape[0])
-        for camera, owners, rects in self.cameras.values():
-            table = np.full((len(self.evs), 4), np.nan)
-            table[owners] = rects
-            sel = np.flatnonzero(np.isfinite(table[owner, 0]))
-            if sel.size == 0:
-                continue
-            r, valid = projected_rects(boxes[sel], camera)
-            total[sel] += np.where(valid, iou_2d_paired(r, table[owner[sel]]), 0.0)
-        return total / self.n_views[owner]
-
-    def terms(self, owner: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(IoU, weighted point gain, surface-return count), each (M,)."""
-        p = self.p
-        gain = np.zeros(boxes.shape[0])
-        surface = np.zeros(boxes.shape[0])
-        raised = boxes.copy()
-        raised[:, 2] += p.clearance / 2.0
-        raised[:, 5] = np.maximum(raised[:, 5] - p.clearance, 0.05)
-        for sel, width in self._chunks(owner, self.n_support):
-            o = owner[sel]
-            g, surf = visibility_gain(self.support[o, :width], boxes[sel], p.surface_sigma, p.surface_offset,
-                                      p.inside_floor, p.through_weight, p.occluder_weight, p.surface_band)
-            w = self.support_w[o, :width]
-            gain[sel] += (g * w).sum(axis=1)
-            surface[sel] = (surf & (w > 0)).sum(axis=1)
-        for sel, width in self._chunks(owner, self.n_ground):
-            o = owner[sel]
-            g, _ = visibility_gain(self.ground_pts[o, :width], raised[sel], p.surface_sigma, p.surface_offset,
-                                   p.inside_floor, p.through_weight)
-            gain[sel] += (np.minimum(g, 0.0) * self.ground_w[o, :width]).sum(axis=1)
-        return self.iou(owner, boxes), gain, surface
-
-    def _chunks(self, owner: np.ndarray, counts: np.ndarray):
-        """Candidate index chunks grouped by their owner's point count (padding stays small):
-        yields (indices, points to use)."""
-        order = np.argsort(counts[owner], kind="stable")
-        sorted_counts = np.maximum(counts[owner[order]], 1)
-        budget = self.chunk * 64
-        start = 0
-        while start < order.size:
-            span = np.arange(1, order.size - start + 1)
-            fits = span * sorted_counts[start:] <= budget
-            stop = start + max(1, int(np.count_nonzero(fits)))  # cost grows with stop: a prefix fits
-            width = int(counts[owner[order[stop - 1]]])
-            if width > 0:
-                yield order[start:stop], width
-            start = stop
-
-    def __call__(self, owner: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-        iou, gain, _ = self.terms(owner, boxes)
-        p = self.p
-        size = (np.log(boxes[:, 3:6] / self.priors[owner]) ** 2).sum(axis=1)
-        return p.iou_weight * iou + p.fit_weight * gain / self.norm[owner] - p.size_weight * size
+# --------------------------------------------------------------------------- seeds
 
 
 def _yaw_grid(num: int) -> np.ndarray:
@@ -327,71 +161,151 @@ def _yaw_grid(num: int) -> np.ndarray:
 
 
 def sweep_seeds(obj: Objective, params: SearchParams) -> tuple[np.ndarray, np.ndarray]:
-    """Geometric seeds of every object: boxes of prior size on the ray through the centre of its
-    first 2D box at ``depth_sweep_steps`` depths x ``sweep_yaws`` yaws; per yaw the depth with
-    the best projected IoU. Returns (owner (S,), boxes (S, 7))."""
-    depths = np.geomspace(params.min_depth, params.max_depth, params.depth_sweep_steps)
+    """Geometric seeds of every object: prior-size boxes on the ray through the centre of its
+    first 2D box, ``sweep_yaws`` yaws; per yaw the depth of best projected IoU, found on a
+    geometric grid of ``depth_sweep_steps`` depths and bisected ``sweep_refine_levels`` times in
+    log depth. The grid starts where the box is wholly in front of the camera (half its diagonal
+    beyond the near plane): nearer boxes are slow to project exactly and their objects have
+    LiDAR support (point seeds). Returns (owner (N * Y,), boxes (N * Y, 7))."""
+    n = len(obj.evs)
     yaws = _yaw_grid(params.sweep_yaws)
-    d, y = (a.reshape(-1) for a in np.meshgrid(depths, yaws, indexing="ij"))
-    owners, xys = [], []
+    ny = yaws.size
+    origin, ray = np.zeros((n, 2)), np.zeros((n, 2))
+    cameras: dict[str, list[int]] = {}
     for k, ev in enumerate(obj.evs):
-        v = ev.views[0]
-        centre = np.array([[(v.rect[0] + v.rect[2]) / 2.0, (v.rect[1] + v.rect[3]) / 2.0]])
-        ray = pixel_rays(centre, v.camera)[0]
-        xys.append(camera_centre(v.camera)[None, :2] + d[:, None] * ray[None, :2])
-        owners.append(np.full(d.size, k))
-    owner = np.concatenate(owners)
-    boxes = obj.place(owner, np.concatenate(xys), np.tile(y, len(obj.evs)))
-    iou = obj.iou(owner, boxes).reshape(len(obj.evs), depths.size, yaws.size)
-    best = np.argmax(iou, axis=1)  # (N, Y)
-    boxes = boxes.reshape(len(obj.evs), depths.size, yaws.size, 7)
-    n, ny = np.meshgrid(np.arange(len(obj.evs)), np.arange(yaws.size), indexing="ij")
-    return n.reshape(-1), boxes[n, best, ny].reshape(-1, 7)
+        cameras.setdefault(ev.views[0].camera.name, []).append(k)
+    for idx in cameras.values():
+        cam = obj.evs[idx[0]].views[0].camera
+        rect = np.stack([obj.evs[k].views[0].rect for k in idx])
+        centre = np.column_stack([(rect[:, 0] + rect[:, 2]) / 2.0, (rect[:, 1] + rect[:, 3]) / 2.0])
+        ray[idx] = pixel_rays(centre, cam)[:, :2]
+        origin[idx] = camera_centre(cam)[:2]
+    start = np.maximum(params.min_depth, MIN_DEPTH + 0.5 * np.linalg.norm(obj.priors, axis=1))
+    log_lo = np.log(start)
+    log_hi = np.log(np.maximum(params.max_depth, start * 1.01))
+    steps = params.depth_sweep_steps
+    owner = np.repeat(np.arange(n), ny)
+    yaw = np.tile(yaws, n)
+
+    grid = log_lo[:, None] + (log_hi - log_lo)[:, None] * np.linspace(0.0, 1.0, steps)[None]  # (N, S)
+    g_owner = np.repeat(np.arange(n), steps * ny)
+    g_log = np.repeat(grid.reshape(-1), ny)
+    g_yaw = np.tile(yaws, n * steps)
+    g_boxes = obj.place(g_owner, origin[g_owner] + np.exp(g_log)[:, None] * ray[g_owner], g_yaw)
+    g_iou = obj.iou(g_owner, g_boxes, exact=False).reshape(n, steps, ny)
+    best = np.argmax(g_iou, axis=1)  # (N, Y)
+    rows = np.arange(n)[:, None]
+    cur_log = grid[rows, best].reshape(-1)
+    cur_iou = g_iou[rows, best, np.arange(ny)[None]].reshape(-1)
+    cur_boxes = g_boxes.reshape(n, steps, ny, 7)[rows, best, np.arange(ny)[None]].reshape(-1, 7)
+    step = np.repeat((log_hi - log_lo) / (steps - 1), ny)
+    lo_b, hi_b = np.repeat(log_lo, ny), np.repeat(log_hi, ny)
+    for _ in range(params.sweep_refine_levels):
+        step = step / 2.0
+        trial = np.clip(np.concatenate([cur_log - step, cur_log + step]), np.tile(lo_b, 2), np.tile(hi_b, 2))
+        xy = np.tile(origin[owner], (2, 1)) + np.exp(trial)[:, None] * np.tile(ray[owner], (2, 1))
+        boxes = obj.place(np.tile(owner, 2), xy, np.tile(yaw, 2))
+        iou = obj.iou(np.tile(owner, 2), boxes, exact=False).reshape(2, -1)
+        side = np.argmax(iou, axis=0)  # ties: the nearer depth
+        idx = side * owner.size + np.arange(owner.size)
+        best_iou = iou[side, np.arange(owner.size)]
+        better = best_iou > cur_iou
+        cur_log[better], cur_iou[better], cur_boxes[better] = trial[idx[better]], best_iou[better], boxes[idx[better]]
+    if params.sweep_spread <= 0.0:
+        return owner, cur_boxes
+    # The sweep's IoU optimum is where a prior-size box fits the 2D box, not necessarily where the
+    # object is: seeds a little nearer and farther give the refinement other basins.
+    spread = np.log1p(params.sweep_spread)
+    trial = np.concatenate([cur_log - spread, cur_log + spread])
+    xy = np.tile(origin[owner], (2, 1)) + np.exp(trial)[:, None] * np.tile(ray[owner], (2, 1))
+    spread_boxes = obj.place(np.tile(owner, 2), xy, np.tile(yaw, 2))
+    return np.concatenate([owner, owner, owner]), np.concatenate([cur_boxes, spread_boxes])
+
+
+def lshape_yaws(xy: np.ndarray, sizes: np.ndarray, coarse: int = 30, fine: int = 1,
+                d_min: float = 0.02) -> np.ndarray:
+    """Orientation (radians, in [0, pi/2)) of the rectangle that best fits each group of BEV
+    points in the sense of the closeness criterion of L-shape fitting (Zhang et al., IV 2017):
+    the points lie close to the rectangle's edges. The minimum-area rectangle is ambiguous for
+    L-shaped returns (it may align with the L's hypotenuse); closeness is not.
+
+    ``xy`` (n, 2): the groups' points, contiguous; ``sizes`` (C,) points per group (>= 1).
+    Coarse-to-fine: ``coarse`` angles over [0, pi/2), then the best one +- ``fine`` steps of a
+    third of the coarse spacing. Returns (C,).
+    """
+    sizes = np.asarray(sizes, dtype=np.int64)
+    starts = np.cumsum(sizes) - sizes
+    seg = np.repeat(np.arange(sizes.size), sizes)
+    px, py = xy[:, 0], xy[:, 1]
+
+    def closeness(angles: np.ndarray) -> np.ndarray:  # (A, n) per-point angles -> (C, A)
+        c, s = np.cos(angles), np.sin(angles)
+        x = px * c + py * s
+        y = py * c - px * s
+        dx = np.minimum(x - _seg_min(x, starts)[:, seg], _seg_max(x, starts)[:, seg] - x)
+        dy = np.minimum(y - _seg_min(y, starts)[:, seg], _seg_max(y, starts)[:, seg] - y)
+        return np.add.reduceat(1.0 / np.maximum(np.minimum(dx, dy), d_min), starts, axis=1).T
+
+    spacing = np.pi / 2.0 / coarse
+    grid = np.arange(coarse) * spacing
+    best = grid[np.argmax(closeness(grid[:, None]), axis=1)]  # (C,)
+    if fine == 0:
+        return best
+    offsets = np.arange(-fine, fine + 1) * (spacing / 3.0)
+    cand = np.mod(best[:, None] + offsets[None], np.pi / 2.0)  # (C, F)
+    pick = np.argmax(closeness(cand[seg].T), axis=1)
+    return cand[np.arange(sizes.size), pick]
+
+
+def _seg_min(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Minimum of every contiguous segment (starting at ``starts``) along the last axis."""
+    return np.minimum.reduceat(values, starts, axis=-1)
+
+
+def _seg_max(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Maximum of every contiguous segment (starting at ``starts``) along the last axis."""
+    return np.maximum.reduceat(values, starts, axis=-1)
+
+
+def lshape_yaw(xy: np.ndarray, d_min: float = 0.02) -> float:
+    """:func:`lshape_yaws` of one group of BEV points (n >= 1, 2)."""
+    return float(lshape_yaws(np.asarray(xy, dtype=np.float64), np.array([xy.shape[0]]), d_min=d_min)[0])
 
 
 def lshape_seeds(obj: Objective, params: SearchParams) -> tuple[np.ndarray, np.ndarray]:
-    """Point seeds: for each of an object's largest depth clusters and ``seed_yaws`` yaws (plus the
-    cluster's L-shape-fit yaw and its perpendicular), the prior-size box whose sensor-facing faces touch the
-    cluster's extremes, extending away from the sensor. Returns (owner (S,), boxes (S, 7))."""
-    owners, xys, yaws_all = [], [], []
+    """Point seeds: for each of an object's ``max_clusters`` largest depth clusters and
+    ``seed_yaws`` yaws (plus, for clusters of 3 or more returns, the cluster's L-shape-fit yaw and
+    its perpendicular), the prior-size box whose sensor-facing faces touch the cluster's
+    extremes, extending away from the sensor. Returns (owner (S,), boxes (S, 7))."""
+    parts, owners = [], []
     for k, ev in enumerate(obj.evs):
         for idx in ev.clusters[: params.max_clusters]:
-            pts = ev.support[idx, :2]
-            yaws = list(_yaw_grid(params.seed_yaws))
-            if pts.shape[0] >= 3:  # the rectangle's sides, either of which may be the length
-                angle = lshape_yaw(pts)
-                yaws.extend([angle, angle + np.pi / 2.0])
-            yaws = np.asarray(yaws)
-            c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
-            lx = pts[None, :, 0] * c + pts[None, :, 1] * s  # (Y, n), sensor at the local origin
-            ly = -pts[None, :, 0] * s + pts[None, :, 1] * c
-            cx = _away_from_sensor(lx.min(axis=1), lx.max(axis=1), ev.prior[0] / 2.0)
-            cy = _away_from_sensor(ly.min(axis=1), ly.max(axis=1), ev.prior[1] / 2.0)
-            xys.append(np.stack([cx * c[:, 0] - cy * s[:, 0], cx * s[:, 0] + cy * c[:, 0]], axis=1))
-            yaws_all.append(yaws)
-            owners.append(np.full(yaws.size, k))
-    if not owners:
+            parts.append(ev.support[idx, :2])
+            owners.append(k)
+    if not parts:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 7))
-    owner = np.concatenate(owners)
-    return owner, obj.place(owner, np.concatenate(xys), np.concatenate(yaws_all))
+    sizes = np.array([p.shape[0] for p in parts])
+    xy = np.concatenate(parts)
+    owner_c = np.asarray(owners, dtype=np.int64)
+    angle = lshape_yaws(xy, sizes)
+    yaws = np.concatenate([np.broadcast_to(_yaw_grid(params.seed_yaws), (sizes.size, params.seed_yaws)),
+                           np.stack([angle, angle + np.pi / 2.0], axis=1)], axis=1)  # (C, Y + 2)
+    valid = np.ones(yaws.shape, dtype=bool)
+    valid[:, params.seed_yaws:] = sizes[:, None] >= 3  # the rectangle's sides: either may be the length
+    starts = np.cumsum(sizes) - sizes
+    seg = np.repeat(np.arange(sizes.size), sizes)
+    c, s = np.cos(yaws), np.sin(yaws)
+    lx = xy[:, 0:1] * c[seg] + xy[:, 1:2] * s[seg]  # (n, Y + 2), sensor at the local origin
+    ly = xy[:, 1:2] * c[seg] - xy[:, 0:1] * s[seg]
+    half = obj.priors[owner_c] / 2.0
+    cx = _away_from_sensor(_seg_min(lx.T, starts).T, _seg_max(lx.T, starts).T, half[:, 0:1])
+    cy = _away_from_sensor(_seg_min(ly.T, starts).T, _seg_max(ly.T, starts).T, half[:, 1:2])
+    centre = np.stack([cx * c - cy * s, cx * s + cy * c], axis=-1)  # (C, Y + 2, 2)
+    owner = np.broadcast_to(owner_c[:, None], yaws.shape)[valid]
+    return owner, obj.place(owner, centre[valid], yaws[valid])
 
 
-def lshape_yaw(xy: np.ndarray, steps: int = 90, d_min: float = 0.02) -> float:
-    """Orientation (radians, modulo pi/2) of the rectangle that best fits BEV points (n, 2) in the
-    sense of the closeness criterion of L-shape fitting (Zhang et al., IV 2017): the points lie
-    close to the rectangle's edges. The minimum-area rectangle is ambiguous for L-shaped returns
-    (it may align with the L's hypotenuse); closeness is not."""
-    angles = np.arange(steps) * (np.pi / 2.0 / steps)
-    c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]
-    x = xy[None, :, 0] * c + xy[None, :, 1] * s
-    y = -xy[None, :, 0] * s + xy[None, :, 1] * c
-    dx = np.minimum(x - x.min(axis=1, keepdims=True), x.max(axis=1, keepdims=True) - x)
-    dy = np.minimum(y - y.min(axis=1, keepdims=True), y.max(axis=1, keepdims=True) - y)
-    closeness = (1.0 / np.maximum(np.minimum(dx, dy), d_min)).sum(axis=1)
-    return float(angles[int(np.argmax(closeness))])
-
-
-def _away_from_sensor(lo: np.ndarray, hi: np.ndarray, half: float) -> np.ndarray:
+def _away_from_sensor(lo: np.ndarray, hi: np.ndarray, half: np.ndarray) -> np.ndarray:
     """Box-centre coordinate along one axis (sensor at 0): the face nearer the sensor on the
     points' near extreme, the box extending away; the points' middle when they span the box or
     straddle the sensor."""
@@ -405,36 +319,50 @@ def _away_from_sensor(lo: np.ndarray, hi: np.ndarray, half: float) -> np.ndarray
 def select_seeds(obj: Objective, owner: np.ndarray, seeds: np.ndarray,
                  params: SearchParams) -> tuple[np.ndarray, np.ndarray]:
     """Per object, the ``top_seeds`` best seeds whose BEV centres are at least half the prior's
-    diagonal apart and whose ``J`` is within ``seed_margin`` of the object's best seed.
-    Returns (owner (K,), boxes (K, 7))."""
-    values = obj(owner, seeds)
-    keep: list[int] = []
-    for k in range(len(obj.evs)):
-        mine = np.flatnonzero(owner == k)
-        min_dist = 0.5 * float(np.hypot(obj.priors[k, 0], obj.priors[k, 1]))
-        chosen: list[int] = []
-        for i in mine[np.argsort(-values[mine], kind="stable")]:
-            if chosen and values[i] < values[chosen[0]] - params.seed_margin:
-                break
-            if all(np.hypot(*(seeds[i, :2] - seeds[j, :2])) >= min_dist for j in chosen):
-                chosen.append(int(i))
-            if len(chosen) == params.top_seeds:
-                break
-        keep.extend(chosen)
-    keep_a = np.asarray(keep, dtype=np.int64)
-    return owner[keep_a], seeds[keep_a]
+    diagonal apart and whose ``J`` is within ``seed_margin`` of the object's best seed (greedy in
+    descending ``J``, ties: input order; ``J`` estimated by :meth:`Objective.cheap` when
+    ``cheap_selection``). Returns (owner (K,), boxes (K, 7)), grouped by owner."""
+    values = obj.cheap(owner, seeds) if params.cheap_selection else obj(owner, seeds)
+    order = np.lexsort((-values, owner))
+    own, val, xy = owner[order], values[order], seeds[order, :2]
+    first = np.r_[True, own[1:] != own[:-1]]
+    best = np.maximum.reduceat(val, np.flatnonzero(first))[np.cumsum(first) - 1]
+    available = val >= best - params.seed_margin
+    min_dist = 0.5 * np.hypot(obj.priors[own, 0], obj.priors[own, 1])
+    chosen = np.zeros(own.size, dtype=bool)
+    for _ in range(params.top_seeds):
+        idx = np.flatnonzero(available)
+        if idx.size == 0:
+            break
+        pick = idx[np.r_[True, own[idx[1:]] != own[idx[:-1]]]]  # first available of each owner
+        chosen[pick] = True
+        available[pick] = False
+        anchor = np.full((len(obj.evs), 2), np.nan)
+        anchor[own[pick]] = xy[pick]
+        near = np.hypot(*(xy - anchor[own]).T) < min_dist  # NaN (no pick for the owner): False
+        available &= ~near
+    keep = order[chosen]
+    return owner[keep], seeds[keep]
 
 
-def refine(obj: Objective, owner: np.ndarray, seeds: np.ndarray,
-           params: SearchParams) -> tuple[np.ndarray, np.ndarray]:
+# --------------------------------------------------------------------------- refinement
+
+
+def refine(obj: Objective, owner: np.ndarray, seeds: np.ndarray, params: SearchParams,
+           rounds: int | None = None, prune_after: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pattern search from ``seeds`` (K, 7) over (radial, lateral, yaw, l, w, h scales).
 
-    Each round evaluates +-step on every coordinate of every seed and the combination of every
-    coordinate's improving move (one batched evaluation per round for all objects); a seed moves
-    to the best of these when it improves ``J``. Coordinates whose moves did not improve halve
-    their step. Radial steps grow with range (so does depth uncertainty). Returns the refined
-    boxes (K, 7) and ``J`` (K,).
+    Each round explores +-step along every coordinate of every seed, ranked by
+    :meth:`Objective.cheap` (with the seed itself, so the estimates compare like with like); the
+    combination of every improving move and the best single move are then scored exactly, and a
+    seed moves to the better one when it improves ``J``. Coordinates whose moves did not improve
+    halve their step. Radial steps grow with range (so does depth
+    uncertainty). After ``prune_after`` rounds (default ``params.prune_after``) only the best
+    seed of every object goes on. A round is two batched calls for all objects. Returns the
+    refined (owner (K',), boxes (K', 7), ``J`` (K',)).
     """
+    rounds = params.refine_rounds if rounds is None else rounds
+    prune_after = params.prune_after if prune_after is None else prune_after
     k = seeds.shape[0]
     x = np.concatenate([np.zeros((k, 2)), seeds[:, 6:7], seeds[:, 3:6] / obj.priors[owner]], axis=1)
     base = seeds[:, :2].copy()
@@ -450,67 +378,89 @@ def refine(obj: Objective, owner: np.ndarray, seeds: np.ndarray,
         xy = base[rows] + v[:, 0:1] * radial[rows] + v[:, 1:2] * lateral[rows]
         return obj.place(owner[rows], xy, v[:, 2], np.clip(v[:, 3:6], lo, hi))
 
-    rows = np.arange(k)
-    val = obj(owner, boxes_of(x, rows))
+    val = obj(owner, boxes_of(x, np.arange(k)))
     eye = np.eye(6)
-    for _ in range(params.refine_rounds):
-        plus = x[:, None, :] + eye[None] * steps[:, None, :]  # (K, 6, 6)
-        minus = x[:, None, :] - eye[None] * steps[:, None, :]
-        single = np.concatenate([plus, minus], axis=1)  # (K, 12, 6)
-        sv = obj(np.repeat(owner, 12), boxes_of(single.reshape(-1, 6), np.repeat(rows, 12))).reshape(k, 12)
-        both = sv.reshape(k, 2, 6)
-        improves = both.max(axis=1) > val[:, None] + 1e-9
+    for r in range(rounds):
+        if r == prune_after:
+            keep = _best_per_owner(owner, val)
+            x, base, radial, lateral, steps, owner, val = (
+                a[keep] for a in (x, base, radial, lateral, steps, owner, val))
+            k = keep.size
+        rows = np.arange(k)
+        # Exploration: the seed, then +step and -step on each coordinate, (K, 13, 6).
+        delta = eye[None] * steps[:, None, :]
+        trial = np.concatenate([x[:, None], x[:, None] + delta, x[:, None] - delta], axis=1)
+        est = obj.cheap(np.repeat(owner, 13), boxes_of(trial.reshape(-1, 6), np.repeat(rows, 13))).reshape(k, 13)
+        both = est[:, 1:].reshape(k, 2, 6)
+        improves = both.max(axis=1) > est[:, :1] + 1e-9
         move = np.where(improves, np.where(both.argmax(axis=1) == 0, 1.0, -1.0) * steps, 0.0)
-        combo = x + move
-        cv_ = obj(owner, boxes_of(combo, rows))
-        pick = np.argmax(sv, axis=1)
-        single_val = sv[rows, pick]
-        use_combo = cv_ >= single_val
-        cand = np.where(use_combo[:, None], combo, single[rows, pick])
-        cand_val = np.where(use_combo, cv_, single_val)
-        better = cand_val > val + 1e-9
-        x[better] = cand[better]
+        # The combination of every improving move and the best single move, scored exactly (one
+        # candidate when a single coordinate improves: then both are the same box).
+        live = np.flatnonzero(improves.any(axis=1))
+        best_single = trial[live, 1 + np.argmax(est[live, 1:], axis=1)]
+        two = improves[live].sum(axis=1) > 1
+        cand = np.concatenate([x[live] + move[live], best_single[two]])
+        cand_rows = np.concatenate([live, live[two]])
+        cv = obj(owner[cand_rows], boxes_of(cand, cand_rows))
+        choice = np.arange(live.size)
+        pos, alt = np.flatnonzero(two), live.size + np.arange(int(two.sum()))
+        use_alt = cv[alt] > cv[pos]
+        choice[pos[use_alt]] = alt[use_alt]
+        better = cv[choice] > val[live] + 1e-9
+        x[live[better]] = cand[choice[better]]
         x[:, 3:6] = np.clip(x[:, 3:6], lo, hi)
-        val[better] = cand_val[better]
+        val[live[better]] = cv[choice[better]]
         steps = np.where(improves, steps, steps * 0.5)
-    return boxes_of(x, rows), val
+    return owner, boxes_of(x, np.arange(k)), val
+
+
+def _best_per_owner(owner: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Row index of the highest value of every owner (ties: first row), ascending by owner."""
+    order = np.lexsort((-values, owner))
+    return order[np.r_[True, owner[order][1:] != owner[order][:-1]]]
 
 
 def _finish(obj: Objective, owner: np.ndarray, boxes: np.ndarray, values: np.ndarray,
             params: SearchParams) -> list[DefaultResult]:
     """Best refined box per object, with its evidence summary."""
-    best = np.array([np.flatnonzero(owner == k)[np.argmax(values[owner == k])] for k in range(len(obj.evs))])
-    win, win_owner = boxes[best], owner[best]
-    iou, gain, surface = obj.terms(win_owner, win)
-    out = []
-    for k in range(len(obj.evs)):
-        ev = obj.evs[k]
-        n_in = int(inside(ev.support, win[k : k + 1], params.inside_margin).sum())
-        g = max(float(gain[k]), 0.0)
-        score_geo = float(np.clip(0.5 * iou[k] + 0.5 * g / (g + params.support_prior), 0.0, 1.0))
-        out.append(DefaultResult(win[k].copy(), float(values[best[k]]), float(iou[k]), n_in, int(surface[k]),
-                                 score_geo))
-    return out
+    best = _best_per_owner(owner, values)  # one per object: every object has a seed
+    win = boxes[best]
+    everyone = np.arange(len(obj.evs))
+    iou = obj.iou(everyone, win)
+    gain, surface = obj.gain(everyone, win, surface=True)
+    n_in = count_inside(obj, win, params.inside_margin)
+    g = np.maximum(gain, 0.0)
+    score_geo = np.clip(0.5 * iou + 0.5 * g / (g + params.support_prior), 0.0, 1.0)
+    return [DefaultResult(win[k].copy(), float(values[best[k]]), float(iou[k]), int(n_in[k]), int(surface[k]),
+                          float(score_geo[k])) for k in everyone]
 
 
-def fit_objects(evidences: list[Evidence], ground: GroundModel, params: SearchParams,
-                extra_seeds: list[np.ndarray] | None = None) -> list[DefaultResult]:
-    """The best box of every object, all searched together (batched across objects).
+def count_inside(obj: Objective, boxes: np.ndarray, margin: float) -> np.ndarray:
+    """Support returns of object k within ``margin`` of the inside of ``boxes[k]`` (N, 7), (N,)."""
+    sup = obj.points  # sets 0 .. N-1: the support returns, points-major (P, N)
+    n = boxes.shape[0]
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    dx, dy = sup.x[:, :n] - boxes[:, 0], sup.y[:, :n] - boxes[:, 1]
+    inside = ((np.abs(dx * c + dy * s) <= boxes[:, 3] / 2.0 + margin)
+              & (np.abs(dy * c - dx * s) <= boxes[:, 4] / 2.0 + margin)
+              & (np.abs(sup.z[:, :n] - boxes[:, 2]) <= boxes[:, 5] / 2.0 + margin))
+    real = np.arange(sup.x.shape[0])[:, None] < sup.count[None, :n]
+    return (inside & real).sum(axis=0)
 
-    Seeds: the IoU sweep, the clusters' L-shape placements and ``extra_seeds[k]`` (n_k, 7) of
-    object k when given.
-    """
+
+# --------------------------------------------------------------------------- entry points
+
+
+def fit_objects(evidences: list[Evidence], ground: GroundModel, params: SearchParams) -> list[DefaultResult]:
+    """The best box of every object, all searched together (pass every detection of a frame:
+    each search stage is one batched call). Seeds: the IoU sweep and the clusters' L-shape
+    placements."""
     if not evidences:
         return []
     obj = Objective(evidences, ground, params)
-    owners, seeds = zip(sweep_seeds(obj, params), lshape_seeds(obj, params))
-    owners, seeds = list(owners), list(seeds)
-    for k, extra in enumerate(extra_seeds or []):
-        if extra is not None and len(extra):
-            owners.append(np.full(len(extra), k))
-            seeds.append(np.asarray(extra, dtype=np.float64).reshape(-1, 7))
-    owner, boxes = select_seeds(obj, np.concatenate(owners), np.concatenate(seeds), params)
-    boxes, values = refine(obj, owner, boxes, params)
+    (o1, s1), (o2, s2) = sweep_seeds(obj, params), lshape_seeds(obj, params)
+    owner, boxes = select_seeds(obj, np.concatenate([o1, o2]), np.concatenate([s1, s2]), params)
+    owner, boxes, values = refine(obj, owner, boxes, params)
     return _finish(obj, owner, boxes, values, params)
 
 
@@ -524,7 +474,8 @@ def fit_joint(groups: list[list[Evidence]], seeds: list[np.ndarray], ground: Gro
     """One box per object seen by several detections (cameras), all objects searched together.
 
     ``groups[k]``: the evidences of object k (their 2D boxes are averaged in the IoU term, their
-    returns united); ``seeds[k]`` (n_k, 7) its starting boxes, e.g. the per-camera boxes.
+    returns united); ``seeds[k]`` (n_k, 7) its starting boxes, e.g. the per-camera boxes: the
+    best of them under the joint objective is refined for ``joint_rounds`` rounds.
     """
     if not groups:
         return []
@@ -537,8 +488,7 @@ def fit_joint(groups: list[list[Evidence]], seeds: list[np.ndarray], ground: Gro
     obj = Objective(merged, ground, params)
     owner = np.concatenate([np.full(len(sd), k) for k, sd in enumerate(seeds)])
     starts = np.concatenate([np.asarray(sd, dtype=np.float64).reshape(-1, 7) for sd in seeds])
-    owner, boxes = select_seeds(obj, owner, starts, params)
-    boxes, values = refine(obj, owner, boxes, params)
+    owner, boxes, values = refine(obj, owner, starts, params, rounds=params.joint_rounds, prune_after=0)
     return _finish(obj, owner, boxes, values, params)
 
 

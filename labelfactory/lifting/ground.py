@@ -98,7 +98,9 @@ def _cell_candidates(xy: np.ndarray, z: np.ndarray, cell: float,
     ij = np.floor((xy - lo) / cell).astype(np.int64)
     width = int(ij[:, 0].max()) + 1
     key = ij[:, 1] * width + ij[:, 0]
-    order = np.lexsort((z, key))
+    # Sort by (cell, z) with one float sort: z, mapped into [0, 0.5), is the fraction of the key.
+    span = float(z.max() - z.min()) + 1.0
+    order = np.argsort(key + (z - z.min()) * (0.5 / span))
     key_sorted = key[order]
     starts = np.flatnonzero(np.r_[True, key_sorted[1:] != key_sorted[:-1]])
     counts = np.diff(np.r_[starts, key_sorted.size])
@@ -146,10 +148,10 @@ def estimate_ground(points: np.ndarray, params: GroundParams = GroundParams(), w
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise DataError(f"points must have shape (P, >=3), got {pts.shape}", where=where,
                         fix="pass the sweep as an (P, C) array with x, y, z first")
-    if not np.all(np.isfinite(pts[:, :3])):
+    if not np.isfinite(pts[:, :3].sum()) and not np.all(np.isfinite(pts[:, :3])):
         raise DataError("points have NaN/inf coordinates", where=where, fix="drop non-finite points first")
-    rng = np.hypot(pts[:, 0], pts[:, 1])
-    use = (rng >= params.min_range) & (rng <= params.max_range)
+    range2 = pts[:, 0] ** 2 + pts[:, 1] ** 2
+    use = (range2 >= params.min_range ** 2) & (range2 <= params.max_range ** 2)
     if use.sum() < 30:
         z0 = float(np.percentile(pts[:, 2], 5)) if pts.shape[0] else 0.0
         return flat_ground(z0, params.tolerance)

@@ -19,11 +19,12 @@ import pyarrow as pa
 
 from labelfactory.data.frame import Camera
 from labelfactory.errors import DataError, SchemaError
-from labelfactory.geometry.boxes import count_points_in_boxes, normalize_yaw
+from labelfactory.geometry.boxes import normalize_yaw
 from labelfactory.geometry.nms import batched_nms_2d
 from labelfactory.lifting import gbs_default, gbs_fnp
 from labelfactory.lifting.config import GBSConfig
-from labelfactory.lifting.frustum import camera_view
+from labelfactory.lifting.evidence import Evidence, gather_camera
+from labelfactory.lifting.frustum import camera_view, point_columns
 from labelfactory.lifting.ground import GroundModel, estimate_ground
 from labelfactory.lifting.merge import merge_groups
 from labelfactory.schemas import PROPOSALS
@@ -111,10 +112,11 @@ def lift_frame(
 
     Returns a ``schemas.PROPOSALS`` table (empty, well-formed, when nothing is lifted).
     """
-    pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] < 3:
-        raise DataError(f"points must have shape (P, >=3), got {pts.shape}", where="lift_frame",
+    raw = np.asarray(points)
+    if raw.ndim != 2 or raw.shape[1] < 3:
+        raise DataError(f"points must have shape (P, >=3), got {raw.shape}", where="lift_frame",
                         fix="pass the sweep as an (P, C) array with x, y, z first")
+    pts = np.ascontiguousarray(raw[:, :3], dtype=np.float64)
     rows = DetectionRows(dets, cameras, cfg.score_threshold, cfg.nms_2d_iou)
     if len(rows) == 0:
         return PROPOSALS.empty_table()
@@ -130,8 +132,9 @@ def lift_frame(
 
 def _lift_fnp(points: np.ndarray, rows: DetectionRows, cfg: GBSConfig) -> list[dict]:
     out = []
+    columns = point_columns(points)
     for cam, idx in rows.by_camera():
-        view = camera_view(points, cam)
+        view = camera_view(points, cam, columns=columns)
         priors = np.array([cfg.prior(c) for c in rows.class_name[idx]], dtype=np.float64)
         results = gbs_fnp.lift_camera(view, rows.rect[idx], priors, cfg.fnp)
         norm = cfg.fnp.density_weight + cfg.fnp.iou_weight
@@ -147,19 +150,16 @@ def _lift_fnp(points: np.ndarray, rows: DetectionRows, cfg: GBSConfig) -> list[d
 def _lift_default(points: np.ndarray, rows: DetectionRows, cfg: GBSConfig, ground: GroundModel,
                   forward: float) -> list[dict]:
     sp = cfg.search
-    results: list[gbs_default.DefaultResult] = []
-    evidences: list[gbs_default.Evidence] = []
-    order: list[int] = []
+    evidences: list[Evidence] = []
+    order: list[np.ndarray] = []
+    columns = point_columns(points)
     for cam, idx in rows.by_camera():
-        view = camera_view(points, cam, min_depth=sp.min_depth)
-        height = ground.height_above(view.xyz)
-        share = _rect_share(view.uv, rows.rect[idx])
-        evs = [gbs_default.gather_evidence(view, rows.rect[i], np.asarray(cfg.prior(rows.class_name[i]), dtype=np.float64),
-                                           height, sp, share) for i in idx]
-        results.extend(gbs_default.fit_objects(evs, ground, sp))
-        evidences.extend(evs)
-        order.extend(int(i) for i in idx)
-    rows_of = np.asarray(order, dtype=np.int64)  # result k belongs to detection rows_of[k]
+        view = camera_view(points, cam, min_depth=sp.min_depth, columns=columns)
+        priors = np.array([cfg.prior(c) for c in rows.class_name[idx]], dtype=np.float64)
+        evidences.extend(gather_camera(view, rows.rect[idx], priors, ground.height_above(view.xyz), sp))
+        order.append(idx)
+    rows_of = np.concatenate(order).astype(np.int64)  # result k belongs to detection rows_of[k]
+    results = gbs_default.fit_objects(evidences, ground, sp)  # the whole frame in one batch
     groups, fitted = _merge_across_cameras(rows, rows_of, results, evidences, ground, cfg)
     out = []
     for g, res in zip(groups, fitted):
@@ -192,15 +192,6 @@ def _merge_across_cameras(rows: DetectionRows, rows_of: np.ndarray, results: lis
     return groups, [results[g[0]] if g.size == 1 else joint_of[int(g[0])] for g in groups]
 
 
-def _rect_share(uv: np.ndarray, rects: np.ndarray) -> np.ndarray:
-    """How many of ``rects`` (N, 4) contain each pixel ``uv`` (Q, 2), (Q,) int."""
-    u, v = uv[:, 0], uv[:, 1]
-    share = np.zeros(uv.shape[0], dtype=np.int64)
-    for x1, y1, x2, y2 in rects:
-        share += (u >= x1) & (u < x2) & (v >= y1) & (v < y2)
-    return share
-
-
 def _row(rows: DetectionRows, i: int, box: np.ndarray, score: float, score_geo: float) -> dict:
     return {
         "order": i,
@@ -214,13 +205,55 @@ def _row(rows: DetectionRows, i: int, box: np.ndarray, score: float, score_geo: 
     }
 
 
+def count_points_in_boxes_grid(points: np.ndarray, boxes: np.ndarray, cell: float = 2.0) -> np.ndarray:
+    """:func:`labelfactory.geometry.boxes.count_points_in_boxes` (margin 0, closed faces), for all
+    boxes in one vectorised pass: the points are bucketed once into ``cell``-metre BEV cells
+    (one sort); every box tests only the points of the cells its circumscribed square touches
+    (one contiguous run of the sorted points per cell row). Returns (N,) int64."""
+    counts = np.zeros(boxes.shape[0], dtype=np.int64)
+    if boxes.shape[0] == 0 or points.shape[0] == 0:
+        return counts
+    pts = np.asarray(points, dtype=np.float64)
+    origin = pts[:, :2].min(axis=0)
+    ij = np.floor((pts[:, :2] - origin) / cell).astype(np.int64)
+    n_col = int(ij[:, 0].max()) + 1
+    n_row = int(ij[:, 1].max()) + 1
+    key = ij[:, 1] * n_col + ij[:, 0]
+    order = np.argsort(key)
+    sorted_key = key[order]
+    radius = np.hypot(boxes[:, 3] / 2.0, boxes[:, 4] / 2.0)
+    c0 = np.clip(np.floor((boxes[:, 0] - radius - origin[0]) / cell), 0, n_col - 1).astype(np.int64)
+    c1 = np.clip(np.floor((boxes[:, 0] + radius - origin[0]) / cell), 0, n_col - 1).astype(np.int64)
+    r0 = np.floor((boxes[:, 1] - radius - origin[1]) / cell).astype(np.int64)
+    r1 = np.floor((boxes[:, 1] + radius - origin[1]) / cell).astype(np.int64)
+    r0, r1 = np.clip(r0, 0, n_row - 1), np.clip(r1, 0, n_row - 1)
+    # One (box, cell row) run per row of the box's square.
+    n_rows = np.maximum(r1 - r0 + 1, 0)
+    run_box = np.repeat(np.arange(boxes.shape[0]), n_rows)
+    run_row = r0[run_box] + np.arange(run_box.size) - np.repeat(np.cumsum(n_rows) - n_rows, n_rows)
+    lo = np.searchsorted(sorted_key, run_row * n_col + c0[run_box], side="left")
+    hi = np.searchsorted(sorted_key, run_row * n_col + c1[run_box], side="right")
+    n = hi - lo
+    box = np.repeat(run_box, n)
+    cand = pts[order[np.arange(box.size) - np.repeat(np.cumsum(n) - n - lo, n)]]
+    b = boxes[box]
+    # The expressions of geometry.boxes.points_to_box_local, so the membership is bit-identical.
+    d = cand[:, :3] - b[:, :3]
+    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
+    lx = d[:, 0] * c + d[:, 1] * s
+    ly = -d[:, 0] * s + d[:, 1] * c
+    inside = ((np.abs(lx) <= b[:, 3] / 2.0 + 0.0) & (np.abs(ly) <= b[:, 4] / 2.0 + 0.0)
+              & (np.abs(d[:, 2]) <= b[:, 5] / 2.0 + 0.0))
+    return np.bincount(box[inside], minlength=boxes.shape[0]).astype(np.int64)
+
+
 def proposals_table(rows: list[dict], points: np.ndarray, frame_id: str, method: str, id_tag: str = "gbs") -> pa.Table:
     """Build a ``schemas.PROPOSALS`` table from proposal dicts (``det_id, camera, class_name,
     box (7,), score, score_2d, score_geo``); ``num_points`` counts the frame's points inside."""
     if not rows:
         return PROPOSALS.empty_table()
     boxes = np.stack([r["box"] for r in rows]).astype(np.float64)
-    counts = count_points_in_boxes(points[:, :3], boxes)
+    counts = count_points_in_boxes_grid(points[:, :3], boxes)
     ids = [f"{r['det_id']}:{id_tag}" + ("" if r.get("suffix") is None else f":{r['suffix']}") for r in rows]
     data = {
         "proposal_id": ids,

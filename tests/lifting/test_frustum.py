@@ -53,3 +53,17 @@ def test_camera_view_keeps_in_image_points_in_front(camera):
     assert view.index.tolist() == [0]
     assert view.in_rect(np.array([0.0, 0.0, 1280.0, 720.0])).tolist() == [True]
     assert view.in_rect(np.array([0.0, 0.0, 10.0, 10.0])).tolist() == [False]
+
+
+def test_camera_view_from_shared_columns_is_bit_identical(camera):
+    from labelfactory.lifting.frustum import point_columns
+
+    pts = np.random.default_rng(2).uniform([-5, -30, -3], [60, 30, 3], (2000, 3))
+    plain = camera_view(pts, camera, min_depth=1.0)
+    shared = camera_view(pts, camera, min_depth=1.0, columns=point_columns(pts))
+    np.testing.assert_array_equal(plain.index, shared.index)
+    np.testing.assert_array_equal(plain.uv, shared.uv)
+    np.testing.assert_array_equal(plain.depth, shared.depth)
+    uv, depth = lidar_to_pixels(pts[plain.index], camera)  # the element-wise reference
+    np.testing.assert_array_equal(uv, plain.uv)
+    np.testing.assert_array_equal(depth, plain.depth)

@@ -58,7 +58,7 @@ def test_scores_and_metadata(lifted):
 
 def test_heading_follows_the_ego_forward_axis(lifted):
     yaw = table_boxes(lifted)[:, 6]
-    assert np.all(np.cos(yaw) >= 0)  # identity lidar2ego: forward is +x
+    assert np.all(np.cos(yaw) >= -1e-6)  # identity lidar2ego: forward is +x (float32 yaws)
     assert np.all((yaw >= -np.pi) & (yaw < np.pi))
 
 
@@ -95,3 +95,62 @@ def test_ground_returns_do_not_attract_the_box(camera):
     dets = detections("f", [("CAM", rect_of(phantom, camera), "car", 0.8)])
     props = lift_frame(pts, (camera,), dets, GBSConfig())
     assert props.column("score")[0].as_py() <= 0.8 * GBSConfig().empty_score_scale + 1e-6
+
+
+def test_batched_lshape_yaws_equal_one_group_at_a_time():
+    from labelfactory.lifting.gbs_default import lshape_yaws
+
+    rng = np.random.default_rng(7)
+    groups = [rng.normal(size=(n, 2)) * [2.0, 0.5] for n in (3, 8, 20)]
+    batched = lshape_yaws(np.concatenate(groups), np.array([g.shape[0] for g in groups]))
+    for g, yaw in zip(groups, batched):
+        assert yaw == lshape_yaws(g, np.array([g.shape[0]]))[0]
+        assert 0.0 <= yaw < np.pi / 2
+
+
+def _search_setup(camera):
+    from labelfactory.lifting.evidence import gather_camera
+    from labelfactory.lifting.frustum import camera_view
+    from labelfactory.lifting.ground import flat_ground
+    from labelfactory.lifting.objective import Objective
+    from tests.lifting.scene import GROUND_Z
+
+    boxes = np.stack(list(SCENE.values()))
+    view = camera_view(simulate_lidar(surfaces(boxes), noise=0.02), camera, min_depth=1.0)
+    rects = np.stack([rect_of(b, camera) for b in boxes])
+    priors = np.array([COMMON_SIZE_PRIORS[c] for c in SCENE])
+    p = GBSConfig().search
+    ground = flat_ground(GROUND_Z)
+    evs = gather_camera(view, rects, priors, ground.height_above(view.xyz), p)
+    return Objective(evs, ground, p), p
+
+
+def test_seed_selection_keeps_distinct_seeds_within_the_margin(camera):
+    from labelfactory.lifting.gbs_default import lshape_seeds, select_seeds, sweep_seeds
+
+    obj, p = _search_setup(camera)
+    (o1, s1), (o2, s2) = sweep_seeds(obj, p), lshape_seeds(obj, p)
+    owner, seeds = np.concatenate([o1, o2]), np.concatenate([s1, s2])
+    values = obj.cheap(owner, seeds)
+    chosen_owner, chosen = select_seeds(obj, owner, seeds, p)
+    assert sorted(set(chosen_owner.tolist())) == list(range(len(SCENE)))  # every object keeps a seed
+    for k in range(len(SCENE)):
+        mine = chosen[chosen_owner == k]
+        assert 1 <= len(mine) <= p.top_seeds
+        d = np.hypot(*(mine[:, None, :2] - mine[None, :, :2]).transpose(2, 0, 1))
+        min_dist = 0.5 * np.hypot(*obj.priors[k, :2])
+        assert np.all(d[np.triu_indices(len(mine), 1)] >= min_dist)
+        best = values[owner == k].max()
+        assert np.all(obj.cheap(np.full(len(mine), k), mine) >= best - p.seed_margin - 1e-9)
+
+
+def test_refinement_never_lowers_the_objective(camera):
+    from labelfactory.lifting.gbs_default import refine, sweep_seeds
+
+    obj, p = _search_setup(camera)
+    owner, seeds = sweep_seeds(obj, p)
+    start = obj(owner, seeds)
+    out_owner, boxes, values = refine(obj, owner, seeds, p, prune_after=99)
+    np.testing.assert_array_equal(out_owner, owner)
+    np.testing.assert_allclose(values, obj(owner, boxes), atol=1e-6)
+    assert np.all(values >= start - 1e-9) and np.any(values > start + 0.05)

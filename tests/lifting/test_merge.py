@@ -28,6 +28,15 @@ def test_grouping_rules():
     assert merge_groups(np.zeros((0, 7)), np.array([]), np.array([]), 0.1, 1.0) == []
 
 
+def test_a_row_of_objects_on_a_seam_is_not_chained_into_one():
+    """Barriers 0.9 m apart seen by both cameras: every cross-camera pair is within the merge
+    distance, but each camera's detections are distinct objects - pairs, not one chain."""
+    row = [[7.0, 11.0 + 0.9 * k, -1.3, 0.6, 2.0, 1.0, 0.0] for k in range(4)]
+    seen_by_b = [[b[0] + 0.05, b[1] + 0.1, *b[2:]] for b in row]
+    groups = _groups(row + seen_by_b, ["barrier"] * 8, ["A"] * 4 + ["B"] * 4)
+    assert groups == [[0, 4], [1, 5], [2, 6], [3, 7]]
+
+
 def test_object_on_a_camera_seam_gives_one_box():
     left, right = forward_camera("A", yaw=0.0), forward_camera("B", yaw=1.2)  # overlap 27-42 deg
     gt = box_on_ground(12.0, 8.1, 4.5, 1.85, 1.55, 0.6)  # at 34 deg: in both images

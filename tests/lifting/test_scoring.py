@@ -72,3 +72,46 @@ def test_lshape_yaw_resolves_the_minimum_area_ambiguity():
     # the minimum-area rectangle of an L is ambiguous (here it aligns with the hypotenuse)
     mar = np.deg2rad(cv2.minAreaRect(xy.astype(np.float32))[2]) % (np.pi / 2)
     assert min(abs(mar - yaw), abs(mar - yaw + np.pi / 2)) > np.deg2rad(10)
+
+
+def test_projected_rects_of_several_cameras_in_one_call():
+    from labelfactory.lifting.scoring import CameraStack, projected_rects_multi
+    from tests.lifting.scene import forward_camera
+
+    cams = [forward_camera("A", yaw=0.0), forward_camera("B", yaw=1.0, width=800, height=450, f=500.0)]
+    rng = np.random.default_rng(5)
+    boxes = np.column_stack([rng.uniform(-2, 40, 300), rng.uniform(-25, 25, 300), rng.uniform(-2, 1, 300),
+                             rng.uniform(0.3, 12, 300), rng.uniform(0.3, 4, 300), rng.uniform(0.5, 4, 300),
+                             rng.uniform(-np.pi, np.pi, 300)])
+    which = rng.integers(0, 2, 300)
+    rects, valid = projected_rects_multi(boxes, CameraStack.of(cams), which)
+    for c, cam in enumerate(cams):
+        ref, ref_valid = projected_rects(boxes[which == c], cam)
+        np.testing.assert_array_equal(valid[which == c], ref_valid)
+        np.testing.assert_allclose(rects[which == c], ref, atol=1e-6)
+    # the cheap rectangle contains the exact one
+    loose, loose_valid = projected_rects_multi(boxes, CameraStack.of(cams), which, exact=False)
+    ok = valid & loose_valid
+    assert np.all(loose[ok, :2] <= rects[ok, :2] + 1e-6) and np.all(loose[ok, 2:] >= rects[ok, 2:] - 1e-6)
+
+
+def test_visibility_gain_per_box_parameters_and_float32():
+    from labelfactory.lifting.scoring import visibility_gain_xyz
+
+    rng = np.random.default_rng(6)
+    boxes = np.column_stack([rng.uniform(5, 30, 50), rng.uniform(-8, 8, 50), rng.uniform(-1.5, 0.5, 50),
+                             rng.uniform(0.5, 6, 50), rng.uniform(0.5, 2.5, 50), rng.uniform(0.8, 3, 50),
+                             rng.uniform(-np.pi, np.pi, 50)])
+    pts = boxes[None, :, :3] + rng.normal(0, 1.0, (40, 50, 3)) * boxes[None, :, 3:6]  # points-major (P, M, 3)
+    px, py, pz = (np.ascontiguousarray(pts[..., a]) for a in range(3))
+    occluder = np.where(np.arange(50) % 2 == 0, 0.5, 0.0)
+    band = np.where(np.arange(50) % 3 == 0, 0.5, 0.0)
+    mixed = visibility_gain_xyz(px, py, pz, boxes, 0.2, 0.2, 0.5, 0.5, occluder, band)
+    for k in range(50):
+        alone, _ = visibility_gain(pts[:, k], boxes[k : k + 1], sigma=0.2, offset=0.2, floor=0.5, through_weight=0.5,
+                                   occluder_weight=float(occluder[k]), band=float(band[k]))
+        np.testing.assert_allclose(mixed[:, k], alone[0], atol=1e-12)
+    planes32 = (a.astype(np.float32) for a in (px, py, pz))
+    single = visibility_gain_xyz(*planes32, boxes, 0.2, 0.2, 0.5, 0.5, occluder, band)
+    assert single.dtype == np.float32
+    np.testing.assert_allclose(single, mixed, atol=1e-3)
