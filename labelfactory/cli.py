@@ -125,7 +125,7 @@ def status(config: ConfigOpt = None, set_: SetOpt = None):
     for name, ps in plans.items():
         done = sum(p.fresh for p in ps)
         failed_dir = runner.stage_dir(name) / "_manifest" / "_failed"
-        failed = len(list(failed_dir.glob("*.json"))) if failed_dir.exists() else 0
+        failed = (len(list(failed_dir.glob("*.json"))) if failed_dir.exists() else 0) + runner.failed_frames(name)
         reasons = sorted({p.reason for p in ps if not p.fresh})
         table.add_row(name, str(done), str(len(ps)), str(len(ps) - done), str(failed), ", ".join(reasons))
     console.print(table)

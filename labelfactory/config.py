@@ -135,7 +135,7 @@ def _format_validation(exc: ValidationError, source: str) -> ConfigError:
         else:
             lines.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
     return ConfigError("invalid configuration:\n    " + "\n    ".join(lines), where=source,
-                       fix="fix or remove the keys above; `labelfactory config --defaults` prints every valid key")
+                       fix="fix or remove the keys above; `labelfactory config` prints every valid key with its default")
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> BaseModel:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import pyarrow as pa
 
 from labelfactory.config import Section
@@ -23,6 +24,18 @@ class IngestConfig(Section):
 
     require_images: bool = True
     require_cameras: bool = True
+    decode_images: bool = True  # decode every image once, so a corrupt file fails here, not in a later stage
+
+
+def _check_image(cam) -> None:
+    """Decode a camera image and check its size against the calibration."""
+    image = cv2.imread(str(cam.image_path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise DataError(f"image of {cam.name} cannot be decoded (corrupt or not an image)", where=cam.image_path,
+                        fix="re-copy the image, or drop the frame")
+    if image.shape[1] != cam.width or image.shape[0] != cam.height:
+        raise DataError(f"image of {cam.name} is {image.shape[1]}x{image.shape[0]}, the calibration says "
+                        f"{cam.width}x{cam.height}", where=cam.image_path, fix="use the images the calibration belongs to")
 
 
 def run_frame(ctx: FrameContext) -> pa.Table:
@@ -37,12 +50,14 @@ def run_frame(ctx: FrameContext) -> pa.Table:
             if not Path(cam.image_path).is_file():
                 raise DataError(f"image of {cam.name} not found", where=cam.image_path,
                                 fix="copy the camera images, or set ingest.require_images=false")
+            if cfg.decode_images:
+                _check_image(cam)
     return frames_table([frame_to_row(frame, points.shape[0])])
 
 
 STAGE = Stage(
     name="ingest",
-    version="1",
+    version="2",
     kind="map",
     config_type=IngestConfig,
     inputs=(),

@@ -40,12 +40,13 @@ class Camera:
         K = np.asarray(self.K, dtype=np.float64)
         T = np.asarray(self.lidar2cam, dtype=np.float64)
         where = f"camera {self.name} ({self.image_path})"
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-            raise DataError(f"intrinsics must be a finite 3x3 matrix, got shape {K.shape}", where=where,
-                            fix="check the calibration file of this camera")
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise DataError(f"lidar2cam must be a finite 4x4 matrix, got shape {T.shape}", where=where,
-                            fix="check the calibration file of this camera")
+        for name, mat, shape in (("intrinsics K", K, (3, 3)), ("lidar2cam", T, (4, 4))):
+            if mat.shape != shape:
+                raise DataError(f"{name} must be a {shape[0]}x{shape[1]} matrix, got shape {mat.shape}", where=where,
+                                fix="check the calibration (calibrated_sensor / calib file) of this camera")
+            if not np.all(np.isfinite(mat)):
+                raise DataError(f"{name} has NaN/inf entries", where=where,
+                                fix="check the calibration (calibrated_sensor / calib file) of this camera")
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise DataError(f"image size must be positive, got {self.width}x{self.height}", where=where,
                             fix="check the dataset's image size")

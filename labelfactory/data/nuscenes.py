@@ -293,4 +293,7 @@ class NuScenesAdapter:
         max_dt = MAX_VELOCITY_GAP_S * (2.0 if has_prev and has_next else 1.0)
         if dt > max_dt:
             return np.full(3, np.nan)
+        if not all(np.all(np.isfinite(np.asarray(a["translation"], dtype=np.float64))) for a in (first, last)):
+            # The broken annotation fails its own frame; here its neighbours' velocity is unknown.
+            return np.full(3, np.nan)
         return (np.asarray(last["translation"], dtype=np.float64) - np.asarray(first["translation"], dtype=np.float64)) / dt

@@ -7,6 +7,7 @@ futures are released as soon as their record is read.
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 from typing import Any, Callable, Iterator
@@ -42,6 +43,15 @@ class SerialExecutor:
         pass
 
 
+def guarded(fn: Callable, task: Any) -> Any:
+    """Run ``fn(task)`` on a worker, returning (not raising) bad-input errors: they are
+    deterministic, so dask must not retry them; crashes and lost workers are still retried."""
+    try:
+        return fn(task)
+    except LabelFactoryError as exc:
+        return exc
+
+
 class DaskExecutor:
     """Runs tasks on dask.distributed: an existing scheduler (``address``, or the
     ``DASK_SCHEDULER_ADDRESS`` env var) or a LocalCluster of ``workers`` processes with one thread each."""
@@ -51,11 +61,18 @@ class DaskExecutor:
     def __init__(self, address: str | None = None, workers: int = 2, retries: int = 1):
         from distributed import Client, LocalCluster
 
+        from labelfactory.errors import ConfigError
+
         address = address or os.environ.get("DASK_SCHEDULER_ADDRESS") or None
         self.retries = retries
         self._cluster = None
         if address:
-            self.client = Client(address, timeout="30s")
+            try:
+                self.client = Client(address, timeout="30s")
+            except (ValueError, OSError, TimeoutError) as exc:
+                raise ConfigError(f"cannot connect to the dask scheduler {address}: {exc}", where="--scheduler",
+                                  fix="start one with `dask scheduler` (and `dask worker ADDRESS`), or check the address "
+                                      "(tcp://HOST:PORT); omit --scheduler to run locally") from None
         else:
             self._cluster = LocalCluster(
                 n_workers=workers,
@@ -86,7 +103,7 @@ class DaskExecutor:
 
         if not tasks:
             return
-        futures = self.client.map(fn, tasks, key=keys, pure=False, retries=self.retries,
+        futures = self.client.map(functools.partial(guarded, fn), tasks, key=keys, pure=False, retries=self.retries,
                                   resources=self._usable_resources(resources))
         task_of = {f.key: t for f, t in zip(futures, tasks)}
         for fut in as_completed(futures, raise_errors=False):

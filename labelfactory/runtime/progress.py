@@ -21,7 +21,7 @@ class _Bar:
             self.progress.advance(self.task)
         else:
             state = "FAILED" if failed else "done"
-            self.console.print(f"[{self.name}] shard {self.done}/{self.total} {state}", highlight=False)
+            self.console.print(f"[{self.name}] shard {self.done}/{self.total} {state}", highlight=False, markup=False)
 
 
 class StageProgress:
@@ -45,7 +45,7 @@ class StageProgress:
         msg = (f"{result.stage}: {result.total} shard(s), {result.reused} reused, {result.computed} computed"
                f"{f', {len(result.failed_shards)} FAILED' if result.failed_shards else ''}"
                f"{f', {result.failed_frames} frame(s) skipped' if result.failed_frames else ''} in {result.seconds:.1f} s")
-        self.console.print(msg, highlight=False)
+        self.console.print(msg, highlight=False, markup=False)
 
 
 def is_tty() -> bool:

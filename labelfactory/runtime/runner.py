@@ -13,6 +13,7 @@ import logging
 import os
 import shutil
 import time
+import uuid
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -44,6 +45,7 @@ class ShardPlan:
     reason: str = ""
     upstream_files: dict[str, str] = field(default_factory=dict)
     excluded: list[dict] = field(default_factory=list)
+    waiting: list[str] = field(default_factory=list)  # upstream stages whose shard is not fresh
 
 
 @dataclass
@@ -98,6 +100,7 @@ class Runner:
         self.executor = executor
         self.progress = StageProgress(console=console)
         self._adapter = None
+        self._token = uuid.uuid4().hex
         self._validate_dag()
 
     # ------------------------------------------------------------------ planning
@@ -196,12 +199,14 @@ class Runner:
             files: dict[str, str] = {}
             excluded: dict[str, dict] = {}
             ready = True
+            waiting: list[str] = []
             for name in dict.fromkeys(("ingest", *stage.inputs)):
                 up = self.stages[name]
                 if up.kind == "fit":
                     fp = self._fit_fingerprint(name) if plans.get(name) and plans[name][0].fresh else None
                     if fp is None:
                         ready = False
+                        waiting.append(name)
                         continue
                     inputs[name] = fp
                     continue
@@ -209,6 +214,7 @@ class Runner:
                 rec = read_record(self.stage_dir(name), ip.shard)
                 if upp is None or not upp.fresh or rec is None:
                     ready = False
+                    waiting.append(name)
                     continue
                 if name in stage.inputs:
                     inputs[name] = rec.sha256
@@ -217,7 +223,7 @@ class Runner:
                     excluded.setdefault(f["frame_id"], {"frame_id": f["frame_id"], "error": "UpstreamFailed",
                                                         "message": f"failed in {name}: {f['error']}"})
             if not ready or ing_rec is None:
-                out.append(ShardPlan(ip.shard, ip.frames, None, False, "upstream not ready"))
+                out.append(ShardPlan(ip.shard, ip.frames, None, False, "upstream not ready", waiting=waiting or ["ingest"]))
                 continue
             frames = [f for f in ing_rec.frames if f not in excluded]
             if stage.external_inputs is not None:
@@ -289,9 +295,10 @@ class Runner:
         with self._lock():
             write_config(self.config, self.run_dir / "config.toml")
             plans: dict[str, list[ShardPlan]] = {}
+            needed = {n for t in targets for n in self.upstream_closure(t)} | set(targets)
             for name, stage in self.stages.items():
-                if name not in targets and not any(name in self.upstream_closure(t) for t in targets):
-                    break
+                if name not in needed:
+                    continue
                 if stage.kind == "map":
                     plans[name] = self.plan_map(stage, plans)
                 else:
@@ -316,12 +323,17 @@ class Runner:
                                      fix=(first["fix"] + "; " if first["fix"] else "")
                                      + "all failures are listed in _failures.parquet of the run directory")
                 (self.stage_dir(name) / "_SUCCESS").write_text(f"{time.time()}\n")
-        failed = sum(r.failed_frames for r in results)
+        failed = sum(self.failed_frames(r.stage) for r in results)
         if failed:
             raise PartialRunError(f"{failed} frame(s) failed and were skipped; the rest completed",
                                   where=self.run_dir / "_failures.parquet",
                                   fix="fix the inputs named there and rerun: only affected shards are recomputed")
         return results
+
+    def failed_frames(self, stage: str) -> int:
+        """Frames of ``stage``'s current shards that failed in that stage (upstream failures excluded)."""
+        return sum(sum(f["error"] != "UpstreamFailed" for f in rec.failed)
+                   for rec in read_records(self.stage_dir(stage)).values())
 
     def _executor(self):
         if self.executor is None:
@@ -342,10 +354,17 @@ class Runner:
                 self._run_fit(stage, todo[0])
                 result.computed = 1
         elif todo:
+            blocked = [p for p in todo if p.key is None]
+            if blocked:
+                raise StageError(f"stage {stage.name}: shard {blocked[0].shard} of upstream stage(s) "
+                                 f"{', '.join(blocked[0].waiting)} changed or vanished while this run was in progress",
+                                 where=self.run_dir,
+                                 fix="make sure no other process writes this run directory (e.g. orphaned cluster "
+                                     "tasks of a killed run), then rerun")
             cfg_dict = config_to_dict(self.config)
             tasks = [
                 ShardTask(str(self.run_dir), stage.name, p.shard, p.frames, asdict(p.key), cfg_dict,
-                          p.upstream_files, self._artifacts(stage), self.config.run.on_error, p.excluded)
+                          p.upstream_files, self._artifacts(stage), self.config.run.on_error, p.excluded, self._token)
                 for p in todo
             ]
             keys = [f"{stage.name}-{p.shard}-{p.key.config_hash[:8]}-{time.time_ns()}" for p in todo]
@@ -355,7 +374,7 @@ class Runner:
                         frame_id = getattr(out, "frame_id", "")
                         result.failed_shards.append({"shard": task.shard, "frame_id": frame_id,
                                                      "error": getattr(out, "error", "") or type(out).__name__,
-                                                     "message": getattr(out, "message", None) or repr(out),
+                                                     "message": _message(out),
                                                      "fix": getattr(out, "fix", None) or ""})
                         self._write_shard_failure(stage, task.shard, result.failed_shards[-1])
                         bar.advance(failed=True)
@@ -440,6 +459,13 @@ class Runner:
     def close(self) -> None:
         if self.executor is not None:
             self.executor.close()
+
+
+def _message(exc: BaseException) -> str:
+    """An error's text without its fix line: ``where: message`` for domain errors."""
+    if isinstance(exc, LabelFactoryError):
+        return f"{exc.where}: {exc.message}" if exc.where else exc.message
+    return repr(exc)
 
 
 def artifact_hash(path: Path) -> str:

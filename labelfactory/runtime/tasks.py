@@ -31,6 +31,7 @@ class ShardTask:
     artifacts: dict[str, str] = field(default_factory=dict)
     on_error: str = "fail"
     excluded: list[dict] = field(default_factory=list)  # frames failed upstream: {frame_id, error, message}
+    run_token: str = ""  # one per Runner.run: worker-side caches never outlive a run
 
 
 class FrameFailed(StageError):
@@ -55,13 +56,26 @@ def _rows_of(table: pa.Table, frame_id: str) -> pa.Table:
     return table.filter(pc.equal(table["frame_id"], frame_id))
 
 
+_ADAPTERS: dict[str, object] = {}
+
+
+def _cached_adapter(dataset_cfg, run_token: str):
+    """One adapter per process, run and dataset config: the dataset's tables are parsed once per
+    run on each worker, not once per shard, and never reused by a later run (tables may change)."""
+    from labelfactory.config import canonical_hash
+    from labelfactory.data import adapters
+
+    key = canonical_hash([run_token, dataset_cfg.model_dump(mode="json")])
+    if key not in _ADAPTERS:
+        _ADAPTERS.clear()
+        _ADAPTERS[key] = adapters.make_adapter(dataset_cfg)
+    return _ADAPTERS[key]
+
+
 def _frame_source(task: ShardTask, cfg, stage_cfg):
     """Callable frame_id -> Frame: the adapter for ingest, the ingest shard rows otherwise."""
     if task.stage == "ingest":
-        from labelfactory.data.adapters import make_adapter
-
-        adapter = make_adapter(cfg.dataset)
-        return adapter.load
+        return _cached_adapter(cfg.dataset, task.run_token).load
     from labelfactory.data.rows import frame_from_row
     from labelfactory.schemas import FRAMES
 
