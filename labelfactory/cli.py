@@ -201,6 +201,40 @@ def report_proposals(
     console.print(f"report: {paths['markdown']}")
 
 
+@report_app.command("pool")
+@handle_errors
+def report_pool(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/pool)")] = None,
+):
+    """Unseen-class pool quality on held-out scenes: GBS only, local only, global only, fused."""
+    from labelfactory.experiments.pool import pool_report
+
+    cfg = _load(config, set_)
+    markdown, _ = pool_report(cfg, out)
+    typer.echo(markdown)
+
+
+experiment_app = typer.Typer(no_args_is_help=True, help="Experiments that train and compare several variants.")
+app.add_typer(experiment_app, name="experiment")
+
+
+@experiment_app.command("ablation")
+@handle_errors
+def experiment_ablation(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/ablation)")] = None,
+):
+    """The open-world ablation: student on (a) seen GT, (b) + GBS, (c) + fused pool, (d) (c) + HPD."""
+    from labelfactory.experiments.ablation import run_ablation
+
+    cfg = _load(config, set_)
+    result = run_ablation(cfg, out_dir=out, console=err_console)
+    typer.echo(result.markdown if hasattr(result, "markdown") else result.paths["markdown"].read_text())
+
+
 @app.command("eval")
 @handle_errors
 def eval_cmd(

@@ -137,6 +137,18 @@ LABELS = pa.schema(
     ]
 )
 
+#: teacher_heatmaps: one row per heatmap proposal of the frozen teacher (the HPD targets).
+HEATMAP_PROPOSALS = pa.schema(
+    [
+        *FRAME_KEY,
+        field("x", _FLOAT, "BEV centre x of the peak cell in the lidar frame", unit="m"),
+        field("y", _FLOAT, "BEV centre y of the peak cell in the lidar frame", unit="m"),
+        field("class_name", pa.string(), "class of the heatmap peak"),
+        field("score", _FLOAT, "peak confidence in [0, 1] (= probs[class])"),
+        field("probs", pa.list_(_FLOAT, 10), "per-class probabilities at the peak cell, labelfactory.classes.CLASSES order"),
+    ]
+)
+
 #: _failures.parquet: frames that failed in a stage.
 FAILURES = pa.schema(
     [
@@ -156,6 +168,7 @@ SCHEMAS: dict[str, pa.Schema] = {
     "proposals": PROPOSALS,
     "matches": MATCHES,
     "labels": LABELS,
+    "heatmap_proposals": HEATMAP_PROPOSALS,
     "failures": FAILURES,
 }
 

@@ -7,7 +7,9 @@ import importlib
 from labelfactory.runtime.stage import Stage
 
 #: Stage modules in dependency order. Each defines ``STAGE: Stage``.
-STAGE_MODULES: tuple[str, ...] = ("ingest", "detect2d", "gbs", "discovery", "match")
+STAGE_MODULES: tuple[str, ...] = (
+    "ingest", "detect2d", "gbs", "discovery", "match", "teacher", "refine", "teacher_heatmaps", "fuse", "student", "predict",
+)
 
 
 def all_stages() -> dict[str, Stage]:

@@ -1,0 +1,94 @@
+"""Benchmark: training-step and inference time of the teacher and the student on CPU.
+
+Frames come from a small synthetic dataset (written to a temp folder: 6 cameras at 400 x 225,
+a 32-beam sweep, ~20 boxes per frame), so image decoding and point loading are included, as in
+the stages. Rows: the ``tiny`` test models, the 2-core budget models the stages use by default
+(:data:`stages.teacher.BUDGET_MODEL`, :data:`stages.student.BUDGET_MODEL`) and the models'
+``default`` sizes. ``step``: one AdamW step on a batch of ``--batch`` frames (median over
+``--repeat`` steps after one warm-up step); ``infer``: one frame's forward pass + decoding.
+Times depend on the machine and its load; compare rows of one run only.
+
+Run: ``OMP_NUM_THREADS=1 python bench/models.py [--batch 2] [--repeat 3]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from labelfactory.data.adapters import DatasetConfig, make_adapter
+from labelfactory.data.synthetic import generate
+from labelfactory.models import (
+    InputSpec, StudentConfig, TeacherConfig, build_model, collate, make_local_queries, make_sample,
+)
+from labelfactory.stages.student import BUDGET_MODEL as STUDENT_BUDGET
+from labelfactory.stages.teacher import BUDGET_MODEL as TEACHER_BUDGET
+
+
+def teacher_batch(cfg: TeacherConfig, frames):
+    spec = InputSpec.for_teacher(cfg)
+    samples = []
+    for f in frames:
+        names = list(f.gt.classes)
+        local = make_local_queries(f.gt.boxes, names, f.gt.boxes, names)  # GT as GBS boxes: realistic query counts
+        samples.append(make_sample(f, spec, f.gt.boxes, names, local=local))
+    return collate(samples)
+
+
+def student_batch(cfg: StudentConfig, frames):
+    spec = InputSpec.for_student(cfg)
+    return collate([make_sample(f, spec, f.gt.boxes, list(f.gt.classes)) for f in frames])
+
+
+def bench(cfg, make_batch, frames, batch: int, repeat: int) -> dict:
+    model = build_model(cfg, 0)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    times = []
+    for _ in range(repeat + 1):
+        t0 = time.perf_counter()
+        loss, _ = model.training_loss(make_batch(cfg, frames[:batch]))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        times.append(time.perf_counter() - t0)
+    model.eval()
+    t0 = time.perf_counter()
+    one = make_batch(cfg, frames[:1])
+    model.predict(one) if model.kind == "teacher" else model.detect(one)
+    infer = time.perf_counter() - t0
+    return {"params_m": sum(p.numel() for p in model.parameters()) / 1e6, "step": statistics.median(times[1:]), "infer": infer}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=2)
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = generate(Path(tmp) / "data", frames=max(args.batch, 2), scenes=1, seed=0, width=400, height=225)
+        adapter = make_adapter(DatasetConfig(kind="nuscenes", root=str(root), version="v1.0-synthetic"))
+        frames = [adapter.load(f) for f in adapter.list_frames()]
+        rows = [
+            ("teacher", "tiny", TeacherConfig.tiny(lidar=True), teacher_batch),
+            ("teacher", "budget (stage default)", TEACHER_BUDGET, teacher_batch),
+            ("teacher", "default", TeacherConfig(), teacher_batch),
+            ("student", "tiny", StudentConfig.tiny(), student_batch),
+            ("student", "budget (stage default)", STUDENT_BUDGET, student_batch),
+            ("student", "default", StudentConfig(), student_batch),
+        ]
+        print(f"| model | size | BEV | params (M) | train step, {args.batch} frames (s) | inference, 1 frame (s) |")
+        print("|---|---|---|---:|---:|---:|")
+        for kind, size, cfg, make in rows:
+            r = bench(cfg, make, frames, args.batch, args.repeat)
+            grid = f"{cfg.grid.height}x{cfg.grid.width} @ {cfg.grid.cell:g} m"
+            print(f"| {kind} | {size} | {grid} | {r['params_m']:.2f} | {r['step']:.2f} | {r['infer']:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,217 @@
+"""``labelfactory experiment ablation``: which labels make the student see unseen classes?
+
+The same student (config ``student`` section, ``train`` and ``model``) is trained in four
+variants that differ only in their unseen-class supervision:
+
+(a) seen GT only, (b) seen GT + GBS pseudo labels, (c) seen GT + the fused pool, (d) (c) + HPD.
+
+Layout: the base run (``run.dir``) computes every shared stage once (ingest ... fuse,
+teacher_heatmaps). Each variant is its own run directory ``<run.dir>/ablation/<variant>/`` whose
+shared stage directories are hard links of the base run's (``cp -al``: manifests name files
+relative to their stage directory, so the runner finds them fresh), and whose config differs only
+in the variant's ``student`` keys; the runner then trains that student and runs ``predict``. A
+rerun reuses whatever is fresh. Each variant is scored with the devkit-exact nuScenes metric on
+the held-out scenes only (training never sees them); wall time and peak resident memory of each
+variant are measured.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from labelfactory.config import apply_overrides, config_from_dict, config_to_dict
+from labelfactory.errors import StageError
+from labelfactory.eval.nuscenes import DetectionMetrics
+from labelfactory.eval.run import eval_tables
+from labelfactory.eval.tables import comparison_table
+from labelfactory.experiments.pool import val_frames
+from labelfactory.runtime.runner import Runner
+from labelfactory.store.shards import read_stage
+
+#: Stages a variant recomputes; every other stage is shared with the base run.
+VARIANT_STAGES: tuple[str, ...] = ("student", "predict")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of the ablation: a directory ``name``, a table ``label`` and ``student`` overrides."""
+
+    name: str
+    label: str
+    overrides: tuple[str, ...]
+
+
+#: The four rows. (b) takes the GBS boxes as lifted: no step of the fusion (in particular not
+#: fuse's removal of unseen-class boxes lying on seen GT), so that (b) -> (c) measures the fusion.
+VARIANTS: tuple[Variant, ...] = (
+    Variant("a_seen_gt", "(a) seen GT", ('student.labels="seen_gt"', "student.model.hpd.enabled=false")),
+    Variant("b_gbs", "(b) + GBS", ('student.labels="gbs"', "student.max_seen_overlap=1.0", "student.model.hpd.enabled=false")),
+    Variant("c_pool", "(c) + fused pool", ('student.labels="pool"', "student.model.hpd.enabled=false")),
+    Variant("d_pool_hpd", "(d) + pool + HPD", ('student.labels="pool"', "student.model.hpd.enabled=true")),
+)
+#: Extra rows, run on request: (b') GBS boxes minus those on seen GT (fuse's overlap filter alone).
+EXTRA_VARIANTS: tuple[Variant, ...] = (
+    Variant("b_gbs_filtered", "(b') + GBS off seen GT", ('student.labels="gbs"', "student.model.hpd.enabled=false")),
+)
+
+
+@dataclass
+class VariantResult:
+    variant: Variant
+    run_dir: Path
+    metrics: DetectionMetrics
+    seconds: float
+    peak_rss_mb: float
+    student_info: dict = field(default_factory=dict)
+
+
+@dataclass
+class AblationResult:
+    """All variants, the comparison table (Markdown) and where it was written."""
+
+    results: list[VariantResult]
+    markdown: str
+    summary: dict
+    paths: dict[str, Path]
+
+
+class PeakMemory:
+    """Peak resident set size (MiB) of this process while the block runs (sampled every 0.2 s)."""
+
+    def __init__(self, interval: float = 0.2):
+        self.interval, self.peak = interval, 0.0
+        self._stop = threading.Event()
+
+    @staticmethod
+    def rss_mb() -> float:
+        try:
+            with open("/proc/self/statm") as fh:
+                return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+        except (OSError, ValueError):  # not Linux: fall back to the process-lifetime peak
+            import resource
+
+            return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self.interval):
+            self.peak = max(self.peak, self.rss_mb())
+
+    def __enter__(self) -> "PeakMemory":
+        self.peak = self.rss_mb()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self.rss_mb())
+
+
+def link_stage_dirs(base: Path, target: Path, stages: list[str]) -> None:
+    """Make ``target/<stage>`` a hard-linked copy of ``base/<stage>`` for each stage (``cp -al``)."""
+    target.mkdir(parents=True, exist_ok=True)
+    for name in stages:
+        src, dst = base / name, target / name
+        if dst.exists():
+            shutil.rmtree(dst)
+        if src.is_dir():
+            shutil.copytree(src, dst, copy_function=os.link)
+
+
+def variant_config(config, variant: Variant, run_dir: Path):
+    data = apply_overrides(config_to_dict(config), [*variant.overrides, f'run.dir="{run_dir}"'])
+    return config_from_dict(data)
+
+
+def _run(config, only: list[str] | None, console=None) -> None:
+    """Run the named stages (all when None); ``only`` lists whole DAG prefixes in registry order, so
+    every stage the runner walks past on the way is a target."""
+    runner = Runner(config, console=console)
+    try:
+        runner.run(only=only)
+    finally:
+        runner.close()
+
+
+def shared_stages(runner: Runner) -> list[str]:
+    """Every registered stage that is not the student or downstream of it, in registry order."""
+    variant = {*VARIANT_STAGES, *runner.downstream("student")}
+    return [n for n in runner.stages if n not in variant]
+
+
+def run_ablation(config, variants: tuple[Variant, ...] = VARIANTS, out_dir: Path | None = None,
+                 console=None) -> AblationResult:
+    """Run the base pipeline, then every variant; evaluate on held-out scenes; write
+    ``ablation.md`` / ``ablation.json`` to ``out_dir`` (default ``<run>/reports/ablation``)."""
+    base = Path(config.run.dir).resolve()
+    shared = shared_stages(Runner(config, console=console))
+    t0 = time.time()
+    with PeakMemory() as base_mem:
+        _run(config, shared, console)
+    base_seconds = time.time() - t0
+    frames_tbl = read_stage(base / "ingest")
+    frames = val_frames(frames_tbl, config.holdout)
+    if not frames:
+        raise StageError("no held-out frames to evaluate on", where="holdout.val_fraction",
+                         fix="raise holdout.val_fraction or use a dataset with more scenes")
+    split = config.classes.split_obj()
+    results = []
+    for variant in variants:
+        vdir = base / "ablation" / variant.name
+        link_stage_dirs(base, vdir, shared)
+        vcfg = variant_config(config, variant, vdir)
+        t0 = time.time()
+        with PeakMemory() as mem:
+            _run(vcfg, None, console)  # shared stages are fresh links; student and predict run
+        seconds = time.time() - t0
+        metrics = eval_tables(frames_tbl, read_stage(vdir / "predict"), frames)
+        info = json.loads((vdir / "student" / "artifact" / "model.json").read_text())
+        results.append(VariantResult(variant, vdir, metrics, seconds, mem.peak, info))
+    table = comparison_table({r.variant.label: r.metrics for r in results}, split)
+    md = _markdown(config, results, table, len(frames), base_seconds, base_mem.peak)
+    summary = _summary(config, results, len(frames), base_seconds, base_mem.peak)
+    out_dir = Path(out_dir or base / "reports" / "ablation")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"markdown": out_dir / "ablation.md", "json": out_dir / "ablation.json"}
+    paths["markdown"].write_text(md)
+    paths["json"].write_text(json.dumps(summary, indent=1) + "\n")
+    return AblationResult(results, md, summary, paths)
+
+
+def _num(v: float) -> float | None:
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+def _summary(config, results: list[VariantResult], frames: int, base_seconds: float, base_peak: float) -> dict:
+    split = config.classes.split_obj()
+    return {
+        "run": str(config.run.dir), "split": split.name, "unseen": list(split.unseen), "val_frames": frames,
+        "base": {"seconds": round(base_seconds, 1), "peak_rss_mb": round(base_peak, 1)},
+        "variants": [{
+            "name": r.variant.name, "label": r.variant.label, "run_dir": str(r.run_dir),
+            "mAP": _num(r.metrics.mean_ap), "NDS": _num(r.metrics.nd_score), "AP_seen": _num(r.metrics.ap_seen(split)),
+            "AP_unseen": _num(r.metrics.ap_unseen(split)), "per_class_AP": {c: _num(v) for c, v in r.metrics.mean_dist_aps.items()},
+            "seconds": round(r.seconds, 1), "peak_rss_mb": round(r.peak_rss_mb, 1),
+            "train_frames": r.student_info.get("train_frames"), "unseen_targets": r.student_info.get("unseen_targets"),
+        } for r in results],
+    }
+
+
+def _markdown(config, results: list[VariantResult], table: str, frames: int, base_seconds: float, base_peak: float) -> str:
+    split = config.classes.split_obj()
+    lines = [f"# Open-world ablation: {config.run.dir}", "",
+             f"Split {split.name} (unseen: {', '.join(split.unseen)}); nuScenes metrics (devkit-exact) on {frames} "
+             "held-out frames; values x100.", "", table, "",
+             "| variant | train frames | unseen targets | wall time (s) | peak RSS (MiB) |", "|---|---:|---:|---:|---:|"]
+    lines += [f"| {r.variant.label} | {r.student_info.get('train_frames')} | {r.student_info.get('unseen_targets')} | "
+              f"{r.seconds:.0f} | {r.peak_rss_mb:.0f} |" for r in results]
+    lines += ["", f"Shared stages (ingest ... fuse, teacher_heatmaps): {base_seconds:.0f} s, peak RSS {base_peak:.0f} MiB."]
+    return "\n".join(lines) + "\n"

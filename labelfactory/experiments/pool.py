@@ -1,0 +1,191 @@
+"""``labelfactory report pool``: unseen-class quality of every label source and of the fused pool.
+
+On the held-out scenes (``config.holdout``), for the unseen classes of the split only:
+
+* ``gbs``: raw GBS proposals; ``local``: teacher-rectified GBS proposals (``refine``, source
+  local); ``global``: the teacher's own detections (``refine``, source global); ``fused``: the
+  pseudo labels of the pool (``fuse``, all rows but the seen GT copies).
+* Per source (:func:`labelfactory.report.proposal_report`, devkit matching, CVPR-2019 class
+  ranges, GT without LiDAR points dropped): AP with centre-distance matching (mean over 0.5 / 1 /
+  2 / 4 m and at each), AP at 3D IoU 0.25, recall and precision at 2 m, and the mean centre,
+  scale (1 - aligned IoU) and yaw errors of the 2 m matches — all as means over the unseen
+  classes that have GT.
+* :func:`paired_refinement` — the like-for-like check of the local stream: every local row next
+  to the GBS box it rectified, both scored against the same GT box (the nearest GT of the class
+  within 2 m of the GBS centre): mean errors before / after and the share of boxes improved.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from labelfactory.classes import Split
+from labelfactory.data.rows import gt_table
+from labelfactory.errors import StageError
+from labelfactory.eval.config import CVPR_2019_CLASS_RANGE
+from labelfactory.eval.nuscenes import angle_diff
+from labelfactory.geometry.boxes import BOX_COLUMNS
+from labelfactory.report import proposal_report
+from labelfactory.report.model import ProposalReport
+from labelfactory.store.shards import read_stage
+
+#: Pool sources in report order.
+POOL_SOURCES: tuple[str, ...] = ("gbs", "local", "global", "fused")
+PAIR_RADIUS = 2.0  # m: a GBS box is paired with the nearest same-class GT within this BEV distance
+
+
+def val_frames(frames_tbl: pa.Table, holdout) -> list[str]:
+    """Frame ids of the held-out (validation) scenes, in table order."""
+    return [f for f, s in zip(frames_tbl.column("frame_id").to_pylist(), frames_tbl.column("scene_id").to_pylist())
+            if holdout.is_val(s)]
+
+
+def _read(run_dir: Path, stage: str) -> pa.Table:
+    if not (run_dir / stage).is_dir():
+        raise StageError(f"stage {stage} has no output in this run", where=run_dir / stage,
+                         fix="run the pool first: labelfactory run --until fuse")
+    return read_stage(run_dir / stage)
+
+
+def pool_sources(run_dir: Path, split: Split) -> dict[str, pa.Table]:
+    """Unseen-class rows of each :data:`POOL_SOURCES` entry of a run."""
+    unseen = pa.array(list(split.unseen))
+    gbs = _read(run_dir, "gbs")
+    refine = _read(run_dir, "refine")
+    fuse = _read(run_dir, "fuse")
+    tables = {
+        "gbs": gbs,
+        "local": refine.filter(pc.equal(refine["source"], "local")),
+        "global": refine.filter(pc.equal(refine["source"], "global")),
+        "fused": fuse.filter(pc.not_equal(fuse["source"], "gt")),
+    }
+    return {k: t.filter(pc.is_in(t["class_name"], unseen)) for k, t in tables.items()}
+
+
+def _boxes(tbl: pa.Table) -> np.ndarray:
+    return np.stack([tbl.column(c).to_numpy(zero_copy_only=False) for c in BOX_COLUMNS], axis=1).astype(np.float64)
+
+
+def box_errors(pred: np.ndarray, gt: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-pair errors of ``pred`` vs ``gt`` (both (N, 7)): BEV centre distance (m), nuScenes scale
+    error ``1 - IoU`` of the centred, aligned boxes, and yaw error (rad, modulo 2 pi)."""
+    inter = np.prod(np.minimum(pred[:, 3:6], gt[:, 3:6]), axis=1)
+    union = np.prod(pred[:, 3:6], axis=1) + np.prod(gt[:, 3:6], axis=1) - inter
+    return {
+        "center": np.hypot(pred[:, 0] - gt[:, 0], pred[:, 1] - gt[:, 1]),
+        "scale": 1.0 - inter / union,
+        "yaw": np.abs(angle_diff(pred[:, 6], gt[:, 6], 2 * np.pi)),
+    }
+
+
+def paired_refinement(gbs: pa.Table, local: pa.Table, gt: pa.Table, frames: list[str]) -> dict:
+    """Errors of GBS boxes and of their local refinements against the same GT (see module doc)."""
+    wanted = set(frames)
+    g = gt.filter(pc.is_in(gt["frame_id"], pa.array(frames))).to_pandas() if gt.num_rows else None
+    by_id = {pid: i for i, pid in enumerate(gbs.column("proposal_id").to_pylist())}
+    gbs_boxes, local_boxes = _boxes(gbs), _boxes(local)
+    pairs_before, pairs_after, pairs_gt = [], [], []
+    for k, (fid, cls, parents) in enumerate(zip(local.column("frame_id").to_pylist(), local.column("class_name").to_pylist(),
+                                                local.column("parents").to_pylist())):
+        if fid not in wanted or not parents or parents[0] not in by_id or g is None:
+            continue
+        before = gbs_boxes[by_id[parents[0]]]
+        cand = g[(g.frame_id == fid) & (g.class_name == cls) & (g.num_points > 0)]
+        if cand.empty:
+            continue
+        dist = np.hypot(cand.x.to_numpy() - before[0], cand.y.to_numpy() - before[1])
+        j = int(np.argmin(dist))
+        if dist[j] > PAIR_RADIUS:
+            continue
+        pairs_before.append(before)
+        pairs_after.append(local_boxes[k])
+        pairs_gt.append(cand[list(BOX_COLUMNS)].to_numpy(dtype=np.float64)[j])
+    n = len(pairs_gt)
+    if n == 0:
+        return {"pairs": 0}
+    e0 = box_errors(np.asarray(pairs_before), np.asarray(pairs_gt))
+    e1 = box_errors(np.asarray(pairs_after), np.asarray(pairs_gt))
+    out: dict = {"pairs": n}
+    for key in ("center", "scale", "yaw"):
+        out[key] = {"gbs": float(e0[key].mean()), "local": float(e1[key].mean()),
+                    "improved": float((e1[key] < e0[key]).mean())}
+    return out
+
+
+def _row(name: str, report: ProposalReport) -> dict:
+    u = report.groups["unseen"]
+    return {
+        "source": name, "boxes": u.num_proposals, "gt": u.num_gt, "AP": u.ap, "AP@0.5m": u.ap_center["0.5"],
+        "AP@1m": u.ap_center["1"], "AP@2m": u.ap_center["2"], "AP@4m": u.ap_center["4"], "AP@IoU0.25": u.ap_iou["0.25"],
+        "recall@2m": u.recall, "precision@2m": u.precision, "center_err": u.trans_err, "scale_err": u.scale_err,
+        "yaw_err": u.yaw_err, "per_class_AP": {c.name: c.ap for c in report.classes if c.group == "unseen" and c.num_gt},
+    }
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}" if isinstance(v, float) else str(v)
+
+
+def _markdown(rows: list[dict], paired: dict, split: Split, frames: int, run_dir: Path) -> str:
+    cols = ["source", "boxes", "AP", "AP@0.5m", "AP@1m", "AP@2m", "AP@4m", "AP@IoU0.25", "recall@2m", "precision@2m",
+            "center_err", "scale_err", "yaw_err"]
+    lines = [f"# Unseen-class label pool: {run_dir}", "",
+             f"Split {split.name} (unseen: {', '.join(split.unseen)}); {frames} held-out frames; "
+             f"{rows[0]['gt'] if rows else 0} unseen GT boxes with LiDAR points in class range.", "",
+             "| " + " | ".join(cols) + " |", "|" + "|".join(["---"] + ["---:"] * (len(cols) - 1)) + "|"]
+    lines += ["| " + " | ".join(_fmt(r[c]) for c in cols) + " |" for r in rows]
+    classes = sorted({c for r in rows for c in r["per_class_AP"]})
+    lines += ["", "Per-class AP (centre distance, mean over 0.5/1/2/4 m):", "",
+              "| source | " + " | ".join(classes) + " |", "|---|" + "---:|" * len(classes)]
+    lines += ["| " + r["source"] + " | " + " | ".join(_fmt(r["per_class_AP"].get(c, math.nan)) for c in classes) + " |"
+              for r in rows]
+    if paired.get("pairs"):
+        lines += ["", f"Local refinement, paired ({paired['pairs']} GBS boxes within {PAIR_RADIUS:g} m of a GT of their class):",
+                  "", "| error | GBS | local | improved |", "|---|---:|---:|---:|"]
+        lines += [f"| {k} | {paired[k]['gbs']:.3f} | {paired[k]['local']:.3f} | {paired[k]['improved']:.0%} |"
+                  for k in ("center", "scale", "yaw")]
+    return "\n".join(lines) + "\n"
+
+
+def pool_report(config, out_dir: Path | None = None) -> tuple[str, dict]:
+    """The pool report of ``config``'s run on its held-out frames: (Markdown, JSON-ready dict);
+    also written to ``out_dir`` (default ``<run>/reports/pool``) as ``pool.md`` / ``pool.json``."""
+    run_dir = Path(config.run.dir)
+    split = config.classes.split_obj()
+    frames_tbl = _read(run_dir, "ingest")
+    frames = val_frames(frames_tbl, config.holdout)
+    if not frames:
+        raise StageError("no held-out frames", where="holdout.val_fraction",
+                         fix="raise holdout.val_fraction or use a dataset with more scenes")
+    gt = gt_table(frames_tbl)
+    sources = pool_sources(run_dir, split)
+    rows = []
+    for name in POOL_SOURCES:
+        rep = proposal_report(gt, sources[name], split, frames=frames, class_range=dict(CVPR_2019_CLASS_RANGE))
+        rows.append(_row(name, rep))
+    paired = paired_refinement(sources["gbs"], sources["local"], gt, frames)
+    md = _markdown(rows, paired, split, len(frames), run_dir)
+    result = {"run": str(run_dir), "split": split.name, "unseen": list(split.unseen), "frames": len(frames),
+              "sources": rows, "paired_refinement": paired}
+    out_dir = Path(out_dir or run_dir / "reports" / "pool")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "pool.md").write_text(md)
+    result = _nan_to_none(result)
+    (out_dir / "pool.json").write_text(json.dumps(result, indent=1) + "\n")
+    return md, result
+
+
+def _nan_to_none(obj):
+    if isinstance(obj, dict):
+        return {k: _nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_nan_to_none(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

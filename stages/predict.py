@@ -1,0 +1,47 @@
+"""predict: the trained student's detections on every frame (rows of ``schemas.LABELS``).
+
+``source = "student"``, ``label_id = "student:<frame_id>:<k>"`` (best first), ``parents = []``;
+velocity when the student predicts it, else NaN. ``score_threshold`` overrides the model's
+decoding threshold (mAP wants a low one: the metric integrates over the score ranking).
+"""
+
+from __future__ import annotations
+
+import pyarrow as pa
+from pydantic import Field
+
+from labelfactory.config import Section
+from labelfactory.learning import labels_table, load_artifact
+from labelfactory.models import InputSpec, collate, make_sample
+from labelfactory.runtime.stage import FrameContext, Stage
+from labelfactory.schemas import LABELS
+
+
+class PredictConfig(Section):
+    score_threshold: float = Field(default=0.05, ge=0.0, le=1.0)
+
+
+def setup(cfg: PredictConfig, config, artifacts):
+    student = load_artifact(artifacts, "student", "student")
+    return student, InputSpec.for_student(student.cfg)
+
+
+def run_frame(ctx: FrameContext) -> pa.Table:
+    student, spec = ctx.state
+    det = student.detect(collate([make_sample(ctx.frame, spec)]), score_threshold=ctx.cfg.score_threshold)[0]
+    return labels_table(ctx.frame_id, det.boxes, det.class_names, det.scores, "student",
+                        [f"student:{ctx.frame_id}:{k}" for k in range(len(det))], [[] for _ in range(len(det))],
+                        velocity=det.velocity)
+
+
+STAGE = Stage(
+    name="predict",
+    version="1",
+    kind="map",
+    config_type=PredictConfig,
+    inputs=("ingest", "student"),
+    schema=LABELS,
+    run_frame=run_frame,
+    setup=setup,
+    description="student inference on every frame",
+)

@@ -1,0 +1,98 @@
+"""refine: the frozen teacher's two label sources for unseen classes (rows of ``schemas.LABELS``).
+
+Per frame, one forward pass of the teacher with the frame's **unseen-class** GBS proposals as
+local queries:
+
+* ``source = "local"``: each in-range proposal rectified by the local stream (box correction),
+  ``parents = [proposal_id]``. Class: ``local_class = "gbs"`` keeps the 2D detector's class,
+  ``"teacher"`` takes the teacher's most probable unseen class. Score: ``local_score = "gbs"``
+  keeps the GBS score, ``"teacher"`` the teacher's probability of the class, ``"geometric"``
+  their geometric mean. Proposals outside the teacher's BEV grid cannot be rectified and are
+  left to fuse's raw ``gbs`` source.
+* ``source = "global"``: the global stream's detections of unseen classes, best first, at most
+  ``global_top_k`` with score ``>= global_min_score``; ``parents = []``.
+
+Defaults (chosen before measuring, see ``labelfactory report pool``): the local stream is
+supervised on seen classes only (unmatched unseen-class queries get no local loss), so its class
+probabilities for unseen-class boxes are not trained and the defaults keep the GBS class and
+score, taking only the teacher's geometry; fuse then prefers the rectified box over its raw parent
+(source weights 1.0 vs 0.85). Every score is in [0, 1]. Seen-class proposals and detections are
+never written: seen classes are labelled by GT.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+import pyarrow as pa
+from pydantic import Field
+
+from labelfactory.classes import CLASS_INDEX, CLASSES
+from labelfactory.config import Section
+from labelfactory.learning import BoxSet, labels_table, load_artifact
+from labelfactory.models import InputSpec, collate, make_local_queries, make_sample
+from labelfactory.runtime.stage import FrameContext, Stage
+from labelfactory.schemas import LABELS
+
+
+class RefineConfig(Section):
+    local_class: Literal["gbs", "teacher"] = "gbs"
+    local_score: Literal["gbs", "teacher", "geometric"] = "gbs"
+    global_top_k: int = Field(default=50, ge=0)
+    global_min_score: float = Field(default=0.1, ge=0.0, le=1.0)
+
+
+def setup(cfg: RefineConfig, config, artifacts):
+    teacher = load_artifact(artifacts, "teacher", "teacher")
+    unseen = np.array([CLASS_INDEX[c] for c in config.classes.split_obj().unseen], dtype=np.int64)
+    return teacher, InputSpec.for_teacher(teacher.cfg), unseen
+
+
+def local_rows(frame_id: str, proposals: BoxSet, refined, unseen: np.ndarray, cfg: RefineConfig) -> pa.Table:
+    keep = refined.in_range
+    probs = refined.class_probs[keep]
+    if cfg.local_class == "teacher":
+        labels = unseen[np.argmax(probs[:, unseen], axis=1)] if keep.any() else np.zeros(0, np.int64)
+    else:
+        labels = refined.labels[keep]
+    p_class = probs[np.arange(labels.size), labels].astype(np.float64)
+    gbs = proposals.scores[keep]
+    score = {"gbs": gbs, "teacher": p_class, "geometric": np.sqrt(gbs * p_class)}[cfg.local_score]
+    ids = proposals.ids[keep]
+    return labels_table(frame_id, refined.boxes[keep], [CLASSES[i] for i in labels], score, "local",
+                        [f"local:{p}" for p in ids], [[str(p)] for p in ids])
+
+
+def global_rows(frame_id: str, detections, unseen: np.ndarray, cfg: RefineConfig) -> pa.Table:
+    keep = np.flatnonzero(np.isin(detections.labels, unseen) & (detections.scores >= cfg.global_min_score))
+    keep = keep[np.argsort(-detections.scores[keep], kind="stable")][: cfg.global_top_k]
+    return labels_table(frame_id, detections.boxes[keep], [CLASSES[i] for i in detections.labels[keep]],
+                        detections.scores[keep], "global", [f"global:{frame_id}:{k}" for k in range(keep.size)],
+                        [[] for _ in keep])
+
+
+def run_frame(ctx: FrameContext) -> pa.Table:
+    cfg: RefineConfig = ctx.cfg
+    teacher, spec, unseen = ctx.state
+    proposals = BoxSet.from_table(ctx.inputs["gbs"], source="gbs")
+    proposals = proposals.select(np.isin(proposals.classes, [CLASSES[i] for i in unseen]))
+    queries = make_local_queries(proposals.boxes, list(proposals.classes), where=f"frame {ctx.frame_id}")
+    pred = teacher.predict(collate([make_sample(ctx.frame, spec, local=queries)]))[0]
+    parts = [global_rows(ctx.frame_id, pred.detections, unseen, cfg)]
+    if len(proposals):
+        parts.insert(0, local_rows(ctx.frame_id, proposals, pred.refined, unseen, cfg))
+    return pa.concat_tables(parts)
+
+
+STAGE = Stage(
+    name="refine",
+    version="1",
+    kind="map",
+    config_type=RefineConfig,
+    inputs=("ingest", "gbs", "teacher"),
+    schema=LABELS,
+    run_frame=run_frame,
+    setup=setup,
+    description="frozen teacher: locally rectified unseen GBS boxes + global unseen detections",
+)

@@ -1,0 +1,127 @@
+"""student: train the LiDAR-only CenterPoint student on a label pool (train scenes only).
+
+``labels`` picks the training labels, the rows of the open-world ablation:
+
+* ``"seen_gt"``: seen-class GT only (the closed-set baseline; unseen classes stay background);
+* ``"gbs"``: seen GT + unseen-class GBS proposals scoring ``>= pseudo_min_score``;
+* ``"pool"``: seen GT + the unseen-class pseudo labels of the fused pool (``fuse``) scoring
+  ``>= pseudo_min_score``.
+
+Seen GT always comes from the frames (seen classes with ``>= min_gt_points`` LiDAR points), so
+the variants differ only in their unseen-class labels. Pseudo labels overlapping seen GT (BEV IoU
+``> max_seen_overlap``) are dropped; 1.0 keeps them all (the ablation's row (b) does, so that the
+GBS row gets no step of the fusion, whose seen-GT overlap removal this is; for ``"pool"`` fuse
+has applied it already). With ``model.hpd.enabled`` the teacher's heatmap proposals
+(``teacher_heatmaps``) are distilled into the student's heatmap (HPD). ``model.unseen_classes``
+is set from ``classes``. Artifact: ``model.pt`` + ``model.json``.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from labelfactory.config import Section, canonical_hash
+from labelfactory.data.frame import Frame
+from labelfactory.errors import StageError
+from labelfactory.learning import (
+    BoxSet, FrameBatches, HistoryLog, history_summary, is_train_frame, pseudo_labels, save_artifact, seen_gt,
+    tables_by_frame, training_schedule,
+)
+from labelfactory.models import HeatmapProposals, InputSpec, StudentConfig, TrainConfig, build_model, make_sample, train
+from labelfactory.runtime.stage import FitContext, Stage
+from labelfactory.stages.teacher_heatmaps import proposals_from_table
+
+#: The 2-core budget model: 128 x 128 BEV of 0.8 m over +-51.2 m, widths 16-32.
+BUDGET_MODEL = StudentConfig(pillar_channels=16, backbone_channels=32, head_channels=32)
+
+
+class StudentStageConfig(Section):
+    model: StudentConfig = BUDGET_MODEL
+    train: TrainConfig = TrainConfig(steps=500, lr=2e-3, warmup_steps=30, checkpoint_every=100)
+    labels: Literal["seen_gt", "gbs", "pool"] = "pool"
+    pseudo_min_score: float = Field(default=0.2, ge=0.0, le=1.0)
+    max_seen_overlap: float = Field(default=0.1, ge=0.0, le=1.0)
+    min_gt_points: int = Field(default=1, ge=0)
+    frames_per_batch: int = Field(default=2, ge=1)
+    epochs: float = Field(default=4.0, ge=0.0)
+    seed: int = 0
+
+
+@dataclass
+class StudentItem:
+    frame: Frame
+    boxes: np.ndarray
+    classes: list[str]
+    velocity: np.ndarray
+    teacher: HeatmapProposals | None
+
+
+def model_config(cfg: StudentStageConfig, unseen: tuple[str, ...]) -> StudentConfig:
+    return StudentConfig.model_validate({**cfg.model.model_dump(), "unseen_classes": tuple(unseen)})
+
+
+def training_items(ctx: FitContext, cfg: StudentStageConfig, hpd: bool) -> list[StudentItem]:
+    split = ctx.config.classes.split_obj()
+    frames = [f for f in ctx.frames() if is_train_frame(f, ctx.config.holdout)]
+    ids = {f.frame_id for f in frames}
+    source = {"gbs": "gbs", "pool": "fuse"}.get(cfg.labels)
+    candidates = tables_by_frame(ctx.read(source), ids) if source else {}
+    heatmaps = tables_by_frame(ctx.read("teacher_heatmaps"), ids) if hpd else {}
+    items = []
+    for frame in frames:
+        if (source and frame.frame_id not in candidates) or (hpd and frame.frame_id not in heatmaps):
+            continue  # failed upstream (recorded in _failures.parquet)
+        gt = seen_gt(frame, split, cfg.min_gt_points)
+        pseudo = BoxSet.empty()
+        if source:
+            pseudo = pseudo_labels(BoxSet.from_table(candidates[frame.frame_id], source="gbs"), split,
+                                   cfg.pseudo_min_score, gt.boxes, cfg.max_seen_overlap)
+        items.append(StudentItem(
+            frame, np.concatenate([gt.boxes, pseudo.boxes]), [*map(str, gt.classes), *map(str, pseudo.classes)],
+            np.concatenate([gt.velocity, np.full((len(pseudo), 2), np.nan)]),
+            proposals_from_table(heatmaps[frame.frame_id]) if hpd else None,
+        ))
+    if not items:
+        raise StageError("no training frames for the student", where="holdout",
+                         fix="lower holdout.val_fraction or add scenes; check the upstream stages produced rows")
+    return items
+
+
+def fit(ctx: FitContext) -> None:
+    cfg: StudentStageConfig = ctx.cfg
+    split = ctx.config.classes.split_obj()
+    mcfg = model_config(cfg, split.unseen)
+    spec = InputSpec.for_student(mcfg)
+    items = training_items(ctx, cfg, mcfg.hpd.enabled)
+    batches = FrameBatches(
+        items, lambda it: make_sample(it.frame, spec, it.boxes, it.classes, velocity=it.velocity, teacher_proposals=it.teacher),
+        cfg.frames_per_batch, cfg.train.seed)
+    schedule = training_schedule(cfg.train, cfg.epochs, batches.batches_per_epoch)
+    model = build_model(mcfg, seed=cfg.seed)
+    log = HistoryLog(ctx.work_dir)
+    train(model, batches, schedule, work_dir=ctx.work_dir, progress=sys.stderr.isatty(), on_step=log)
+    unseen = set(split.unseen)
+    save_artifact(ctx.out_dir, model, {
+        "labels": cfg.labels, "hpd": mcfg.hpd.enabled, "seen_classes": list(split.seen), "unseen_classes": list(split.unseen),
+        "stage_config_hash": canonical_hash(cfg.model_dump(mode="json")), "train_frames": len(items),
+        "targets": int(sum(len(it.classes) for it in items)),
+        "unseen_targets": int(sum(sum(c in unseen for c in it.classes) for it in items)),
+        "steps": schedule.steps, "history": history_summary(log.read(), cfg.train.log_every),
+    })
+
+
+STAGE = Stage(
+    name="student",
+    version="1",
+    kind="fit",
+    config_type=StudentStageConfig,
+    inputs=("ingest", "gbs", "fuse", "teacher_heatmaps"),
+    fit=fit,
+    uses=("classes", "holdout"),
+    description="train the LiDAR CenterPoint student on seen GT + a pseudo-label pool (train scenes)",
+)

@@ -1,0 +1,193 @@
+"""teacher: train the BEVOpen3D teacher (camera BEV, global + seen-guided local streams).
+
+Training frames are the scenes ``holdout`` does not reserve for validation. Per frame:
+
+* **global stream** targets: the mixed pool — seen-class GT (with LiDAR support) plus the
+  unseen-class GBS proposals scoring ``>= pseudo_min_score`` that do not overlap seen GT
+  (pseudo labels; their classification weight is ``model.unseen_cls_weight``, 0.45);
+* **local stream** queries: the seen-class GBS proposals; a proposal matched to a seen GT box by
+  ``match`` (``proposal_id -> gt_id``, best 2D IoU when several) learns that box and class,
+  unmatched ones learn "background" (see :mod:`labelfactory.models.teacher`); plus
+  ``local_jitter.copies`` randomly jittered copies of every seen GT box (:class:`LocalJitter`).
+
+Unseen-class GT is never read (``learning.seen_gt``; a test pins it). ``model.unseen_classes``
+is set from ``classes`` (whatever the section says). Samples are decoded per step from the
+frame files; training checkpoints live in the fit work directory, so a killed run resumes
+exactly. Artifact: ``model.pt`` + ``model.json`` (classes, config hashes, frame counts, loss curve).
+"""
+
+from __future__ import annotations
+
+import sys
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field
+
+from labelfactory.config import Section, canonical_hash
+from labelfactory.data.frame import Frame
+from labelfactory.errors import StageError
+from labelfactory.geometry.boxes import normalize_yaw
+from labelfactory.learning import (
+    BoxSet, FrameBatches, HistoryLog, history_summary, is_train_frame, pseudo_labels, save_artifact, seen_gt,
+    tables_by_frame, training_schedule,
+)
+from labelfactory.models import InputSpec, LocalQueries, TeacherConfig, TrainConfig, build_model, make_local_queries, make_sample, train
+from labelfactory.models.grid import BEVGrid
+from labelfactory.runtime.stage import FitContext, Stage
+
+#: The 2-core budget model: 64 x 64 BEV of 1.6 m over +-51.2 m, 192 x 96 images, camera BEV +
+#: LiDAR occupancy (the factory has the LiDAR; box corrections need its geometry).
+BUDGET_MODEL = TeacherConfig(
+    grid=BEVGrid(cell=1.6), image_width=192, image_height=96, image_encoder_width=24, image_features=48,
+    bev_channels=48, decoder_ffn=96, memory_pool=1, lidar=True,
+)
+
+
+class LocalJitter(Section):
+    """Jittered copies of seen GT boxes added as extra local queries (target: the GT box itself).
+
+    GBS errors on seen classes are dominated by class-specific biases (a barrier's long side taken
+    as its length, car lengths over-estimated) that a local stream learns by heart and that do not
+    transfer to unseen classes; class-independent random errors make it learn to fit boxes to
+    the evidence. ``copies`` per GT box; centre noise (m, x/y; a third of it along z), log-size
+    noise, yaw noise (rad) and the probability of a heading flip (pi), all zero-mean.
+
+    Off by default: on synthetic novel4 (README, ``report pool``) two copies per box made the
+    local stream's centre corrections worse on held-out seen classes (0.24 -> 0.29 m) and did not
+    help unseen ones; at 1.6 m BEV cells the pooled box feature cannot localise random offsets.
+    """
+
+    copies: int = Field(default=0, ge=0)
+    center: float = Field(default=0.4, ge=0.0)
+    log_size: float = Field(default=0.15, ge=0.0)
+    yaw: float = Field(default=0.25, ge=0.0)
+    flip: float = Field(default=0.25, ge=0.0, le=1.0)
+
+
+class TeacherStageConfig(Section):
+    """``model``/``train``: the network and the loop. ``pseudo_min_score``: unseen GBS proposals at
+    or above it join the global targets. ``min_gt_points``: seen GT needs this many LiDAR points."""
+
+    model: TeacherConfig = BUDGET_MODEL
+    train: TrainConfig = TrainConfig(steps=800, lr=2e-3, warmup_steps=50, checkpoint_every=100)
+    frames_per_batch: int = Field(default=2, ge=1)
+    epochs: float = Field(default=5.0, ge=0.0)
+    pseudo_min_score: float = Field(default=0.2, ge=0.0, le=1.0)
+    max_seen_overlap: float = Field(default=0.1, ge=0.0, le=1.0)
+    min_gt_points: int = Field(default=1, ge=0)
+    local_jitter: LocalJitter = LocalJitter()
+    seed: int = 0
+
+
+@dataclass
+class TeacherItem:
+    """One training frame: its global targets and local queries."""
+
+    frame: Frame
+    boxes: np.ndarray
+    classes: list[str]
+    local: LocalQueries
+
+
+def model_config(cfg: TeacherStageConfig, unseen: tuple[str, ...]) -> TeacherConfig:
+    return TeacherConfig.model_validate({**cfg.model.model_dump(), "unseen_classes": tuple(unseen)})
+
+
+def jittered(gt_boxes: np.ndarray, jitter: LocalJitter, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(jittered boxes (G * copies, 7), index of each one's GT box); noise seeded by ``key``."""
+    n = gt_boxes.shape[0] * jitter.copies
+    rng = np.random.default_rng(zlib.crc32(key.encode()))
+    src = np.repeat(np.arange(gt_boxes.shape[0]), jitter.copies)
+    out = gt_boxes[src].copy()
+    out[:, :2] += rng.normal(0.0, jitter.center, (n, 2))
+    out[:, 2] += rng.normal(0.0, jitter.center / 3, n)
+    out[:, 3:6] *= np.exp(rng.normal(0.0, jitter.log_size, (n, 3)))
+    out[:, 6] = normalize_yaw(out[:, 6] + rng.normal(0.0, jitter.yaw, n) + np.pi * (rng.random(n) < jitter.flip))
+    return out, src
+
+
+def local_queries(frame: Frame, proposals: BoxSet, matches, gt, split, jitter: LocalJitter | None = None,
+                  jitter_gt=None, seed: int = 0) -> LocalQueries:
+    """Seen-class GBS proposals with their matched seen GT box (NaN row where unmatched), plus
+    ``jitter.copies`` jittered copies of each ``jitter_gt`` box, matched to it."""
+    seen = proposals.select(np.array([split.is_seen(c) for c in proposals.classes], dtype=bool))
+    best: dict[str, tuple[float, str]] = {}
+    m = matches.to_pydict()
+    for pid, gid, iou in zip(m["proposal_id"], m["gt_id"], m["iou"]):
+        if pid and (pid not in best or iou > best[pid][0]):
+            best[pid] = (iou, gid)
+    row_of = {str(g): i for i, g in enumerate(gt.ids)}
+    targets = np.full((len(seen), 7), np.nan)
+    names: list[str | None] = [None] * len(seen)
+    for k, pid in enumerate(seen.ids):
+        hit = best.get(pid)
+        if hit is not None and hit[1] in row_of:
+            targets[k] = gt.boxes[row_of[hit[1]]]
+            names[k] = str(gt.classes[row_of[hit[1]]])
+    boxes, classes = seen.boxes, [*map(str, seen.classes)]
+    if jitter is not None and jitter.copies and jitter_gt is not None and len(jitter_gt):
+        extra, src = jittered(jitter_gt.boxes, jitter, f"{seed}:{frame.frame_id}")
+        boxes, targets = np.concatenate([boxes, extra]), np.concatenate([targets, jitter_gt.boxes[src]])
+        classes += [str(jitter_gt.classes[i]) for i in src]
+        names += [str(jitter_gt.classes[i]) for i in src]
+    return make_local_queries(boxes, classes, targets, names, where=f"frame {frame.frame_id}")
+
+
+def training_items(ctx: FitContext, cfg: TeacherStageConfig) -> list[TeacherItem]:
+    split = ctx.config.classes.split_obj()
+    frames = [f for f in ctx.frames() if is_train_frame(f, ctx.config.holdout)]
+    ids = {f.frame_id for f in frames}
+    gbs = tables_by_frame(ctx.read("gbs"), ids)
+    match = tables_by_frame(ctx.read("match"), ids)
+    items = []
+    for frame in frames:
+        if frame.frame_id not in gbs or frame.frame_id not in match:
+            continue  # failed upstream (recorded in _failures.parquet)
+        gt = seen_gt(frame, split, min_points=0)  # any matched seen GT box is a local target
+        targets = gt.select(gt.num_points >= cfg.min_gt_points)
+        proposals = BoxSet.from_table(gbs[frame.frame_id], source="gbs")
+        pseudo = pseudo_labels(proposals, split, cfg.pseudo_min_score, targets.boxes, cfg.max_seen_overlap)
+        items.append(TeacherItem(
+            frame, np.concatenate([targets.boxes, pseudo.boxes]), [*map(str, targets.classes), *map(str, pseudo.classes)],
+            local_queries(frame, proposals, match[frame.frame_id], gt, split, cfg.local_jitter, targets, cfg.seed),
+        ))
+    if not items:
+        raise StageError("no training frames for the teacher", where="holdout",
+                         fix="lower holdout.val_fraction or add scenes; check that gbs and match produced rows")
+    return items
+
+
+def fit(ctx: FitContext) -> None:
+    cfg: TeacherStageConfig = ctx.cfg
+    split = ctx.config.classes.split_obj()
+    mcfg = model_config(cfg, split.unseen)
+    spec = InputSpec.for_teacher(mcfg)
+    items = training_items(ctx, cfg)
+    batches = FrameBatches(items, lambda it: make_sample(it.frame, spec, it.boxes, it.classes, local=it.local),
+                           cfg.frames_per_batch, cfg.train.seed)
+    schedule = training_schedule(cfg.train, cfg.epochs, batches.batches_per_epoch)
+    model = build_model(mcfg, seed=cfg.seed)
+    log = HistoryLog(ctx.work_dir)
+    train(model, batches, schedule, work_dir=ctx.work_dir, progress=sys.stderr.isatty(), on_step=log)
+    save_artifact(ctx.out_dir, model, {
+        "seen_classes": list(split.seen), "unseen_classes": list(split.unseen),
+        "stage_config_hash": canonical_hash(cfg.model_dump(mode="json")),
+        "train_frames": len(items), "global_targets": int(sum(len(it.classes) for it in items)),
+        "local_queries": int(sum(len(it.local) for it in items)),
+        "local_matched": int(sum(int(it.local.matched.sum()) for it in items)),
+        "steps": schedule.steps, "history": history_summary(log.read(), cfg.train.log_every),
+    })
+
+
+STAGE = Stage(
+    name="teacher",
+    version="1",
+    kind="fit",
+    config_type=TeacherStageConfig,
+    inputs=("ingest", "gbs", "match"),
+    fit=fit,
+    uses=("classes", "holdout"),
+    description="train the BEVOpen3D teacher on seen GT + unseen GBS pseudo labels (train scenes)",
+)

@@ -1,0 +1,71 @@
+"""The learning half end to end on the tiny dataset via the Runner: fuse <- refine, eval, pool report, ablation."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pyarrow.compute as pc
+
+from labelfactory.eval.run import eval_stage
+from labelfactory.experiments import VARIANTS, pool_report, run_ablation, val_frames
+from labelfactory.stages import all_stages
+from labelfactory.store.shards import read_stage
+from tests.learning.conftest import VAL_SCENE, link_run
+
+
+def test_stage_registry_order():
+    names = list(all_stages())
+    assert names[-6:] == ["teacher", "refine", "teacher_heatmaps", "fuse", "student", "predict"]
+
+
+def test_fuse_consumes_refine(chain_run):
+    cfg, run_dir = chain_run
+    refine = {r["label_id"]: r for r in read_stage(run_dir / "refine").to_pylist()}
+    fuse = read_stage(run_dir / "fuse")
+    pseudo = fuse.filter(pc.not_equal(fuse["source"], "gt")).to_pylist()
+    from_teacher = [r for r in pseudo if r["source"] in ("local", "global")]
+    assert from_teacher, "the pool takes teacher boxes"
+    for row in from_teacher:
+        src = refine[row["label_id"].removeprefix("pool:")]
+        assert (src["frame_id"], src["class_name"], src["source"], src["parents"]) == \
+               (row["frame_id"], row["class_name"], row["source"], row["parents"])
+        assert math.isclose(src["x"], row["x"]) and math.isclose(src["score"], row["score"])
+
+
+def test_eval_and_pool_report_on_held_out_frames(chain_run, tmp_path):
+    cfg, run_dir = chain_run
+    frames = val_frames(read_stage(run_dir / "ingest"), cfg.holdout)
+    assert frames and all(f for f in frames)
+    metrics, paths = eval_stage(cfg, "predict", tmp_path / "eval", frames=frames)
+    assert 0.0 <= metrics.mean_ap <= 1.0 and paths["markdown"].exists()
+    md, result = pool_report(cfg, tmp_path / "pool")
+    assert [r["source"] for r in result["sources"]] == ["gbs", "local", "global", "fused"]
+    assert result["frames"] == len(frames) == sum(1 for _ in frames)
+    assert (tmp_path / "pool" / "pool.md").read_text() == md and json.loads((tmp_path / "pool" / "pool.json").read_text())
+    for row in result["sources"]:
+        assert row["AP"] is None or 0.0 <= row["AP"] <= 1.0
+    assert "| fused |" in md
+
+
+def test_ablation_shares_upstream_and_trains_each_variant(chain_run, tmp_path):
+    cfg, run_dir = chain_run
+    base = tmp_path / "base"
+    shared = [n for n in all_stages() if n not in ("student", "predict")]
+    link_run(run_dir, base, shared)
+    cfg = cfg.model_copy(deep=True)
+    cfg.run.dir = str(base)
+    variants = (VARIANTS[0], VARIANTS[3])
+    result = run_ablation(cfg, variants)
+    assert [r.variant.name for r in result.results] == ["a_seen_gt", "d_pool_hpd"]
+    for r in result.results:
+        assert (r.run_dir / "predict").is_dir() and r.seconds > 0 and r.peak_rss_mb > 0
+        # shared stages are hard links of the base run, not recomputed
+        part = next((base / "gbs").glob("part-*.parquet"))
+        assert (r.run_dir / "gbs" / part.name).stat().st_ino == part.stat().st_ino
+    info = [r.student_info for r in result.results]
+    assert info[0]["labels"] == "seen_gt" and info[0]["unseen_targets"] == 0
+    assert info[1]["labels"] == "pool" and info[1]["hpd"] is True
+    summary = json.loads(result.paths["json"].read_text())
+    assert [v["name"] for v in summary["variants"]] == ["a_seen_gt", "d_pool_hpd"]
+    assert "(a) seen GT" in result.markdown and VAL_SCENE
