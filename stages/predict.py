@@ -43,5 +43,6 @@ STAGE = Stage(
     schema=LABELS,
     run_frame=run_frame,
     setup=setup,
+    resources={"GPU": 1},  # torch: runs on GPU workers when the cluster has them, anywhere otherwise
     description="student inference on every frame",
 )

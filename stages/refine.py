@@ -94,5 +94,6 @@ STAGE = Stage(
     schema=LABELS,
     run_frame=run_frame,
     setup=setup,
+    resources={"GPU": 1},  # torch: runs on GPU workers when the cluster has them, anywhere otherwise
     description="frozen teacher: locally rectified unseen GBS boxes + global unseen detections",
 )

@@ -123,5 +123,6 @@ STAGE = Stage(
     inputs=("ingest", "gbs", "fuse", "teacher_heatmaps"),
     fit=fit,
     uses=("classes", "holdout"),
+    resources={"GPU": 1},  # torch: runs on GPU workers when the cluster has them, anywhere otherwise
     description="train the LiDAR CenterPoint student on seen GT + a pseudo-label pool (train scenes)",
 )

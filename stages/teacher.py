@@ -189,5 +189,6 @@ STAGE = Stage(
     inputs=("ingest", "gbs", "match"),
     fit=fit,
     uses=("classes", "holdout"),
+    resources={"GPU": 1},  # torch: runs on GPU workers when the cluster has them, anywhere otherwise
     description="train the BEVOpen3D teacher on seen GT + unseen GBS pseudo labels (train scenes)",
 )

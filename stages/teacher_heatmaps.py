@@ -77,5 +77,6 @@ STAGE = Stage(
     schema=HEATMAP_PROPOSALS,
     run_frame=run_frame,
     setup=setup,
+    resources={"GPU": 1},  # torch: runs on GPU workers when the cluster has them, anywhere otherwise
     description="the frozen teacher's top-K heatmap proposals per frame (for HPD)",
 )

@@ -87,13 +87,17 @@ class DaskExecutor:
     def address(self) -> str:
         return self.client.scheduler.address
 
+    def has_resources(self, resources: dict) -> bool:
+        """Does some worker advertise every one of ``resources``?"""
+        workers = self.client.scheduler_info().get("workers", {}).values()
+        have = [w.get("resources", {}) for w in workers]
+        return all(any(r.get(k, 0) >= v for r in have) for k, v in resources.items())
+
     def _usable_resources(self, resources: dict | None) -> dict | None:
         """Drop resources no worker advertises, so CPU-only clusters still run GPU-capable stages."""
         if not resources:
             return None
-        workers = self.client.scheduler_info().get("workers", {}).values()
-        have = [w.get("resources", {}) for w in workers]
-        if all(any(r.get(k, 0) >= v for r in have) for k, v in resources.items()):
+        if self.has_resources(resources):
             return resources
         log.info("no worker advertises %s; running on any worker", resources)
         return None

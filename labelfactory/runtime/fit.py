@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import time
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
@@ -29,6 +30,27 @@ def _iter_frames(runner) -> Iterator[tuple[str, list[Frame]]]:
     for shard, rec in sorted(read_records(runner.stage_dir("ingest")).items()):
         tbl = read_shard(runner.stage_dir("ingest") / rec.file, FRAMES, stage="ingest")
         yield rec.shard, [frame_from_row(r) for r in tbl.to_pylist()]
+
+
+@dataclass
+class FitTask:
+    """A fit stage as a picklable task (config as a dict, the planned key)."""
+
+    config: dict
+    stage: str
+    key: dict
+
+
+def execute_fit_task(task: FitTask) -> dict:
+    """Run a fit stage on a dask worker: rebuild the runner there and train into the run dir."""
+    from labelfactory.config import config_from_dict
+    from labelfactory.runtime.runner import FIT_SHARD, Runner, ShardPlan
+    from labelfactory.store.manifest import ShardKey
+
+    runner = Runner(config_from_dict(task.config))
+    plan = ShardPlan(FIT_SHARD, [], ShardKey(**task.key), False, "submitted")
+    execute_fit(runner, runner.stages[task.stage], plan)
+    return {"stage": task.stage, "pid": os.getpid()}
 
 
 def execute_fit(runner, stage: Stage, plan) -> None:

@@ -426,8 +426,18 @@ class Runner:
         self._failure_path(stage, shard).unlink(missing_ok=True)
 
     def _run_fit(self, stage: Stage, plan: ShardPlan) -> None:
-        from labelfactory.runtime.fit import execute_fit
+        """Train in this process, or — when the stage declares resources and a cluster is in use —
+        as one task on a worker that advertises them (e.g. ``dask worker --resources GPU=1``)."""
+        from labelfactory.runtime.fit import FitTask, execute_fit, execute_fit_task
 
+        executor = self._executor()
+        if stage.resources and getattr(executor, "name", "") == "dask" and executor.has_resources(stage.resources):
+            task = FitTask(config_to_dict(self.config), stage.name, asdict(plan.key))
+            key = f"{stage.name}-fit-{plan.key.config_hash[:8]}-{time.time_ns()}"
+            for _, out in executor.run(execute_fit_task, [task], [key], stage.resources):
+                if isinstance(out, BaseException):
+                    raise out
+            return
         execute_fit(self, stage, plan)
 
     def _write_failures(self) -> None:

@@ -120,9 +120,9 @@ def _module_of(stage: str) -> str:
                 if importlib.import_module(f"labelfactory.stages.{m}").STAGE.name == stage)
 
 
-#: torch stages that declared no resource when these tests were written (strict xfails: remove a
-#: name once its stage declares ``resources={"GPU": 1}``).
-UNDECLARED = {"teacher", "refine", "teacher_heatmaps", "student", "predict"}
+#: torch stages that declare no resource (strict xfails: remove a name once its stage declares
+#: ``resources={"GPU": 1}``).
+UNDECLARED: set[str] = set()
 
 
 def _declaration_cases():
@@ -154,10 +154,6 @@ FIT_GPU_STAGE = next((n for n in STAGES if STAGES[n].kind == "fit"), None)
 
 @pytest.mark.distributed
 @pytest.mark.skipif(FIT_GPU_STAGE is None, reason="no fit stage registered")
-@pytest.mark.xfail(strict=True, reason=(
-    "Runner._run_fit calls execute_fit in the driver process, so a fit stage's resources are never used: "
-    "teacher/student training runs on the driver even when a --resources GPU=1 worker exists; the fit should "
-    "be submitted through the executor (a picklable fit task) with stage.resources"))
 def test_resource_tagged_fit_stage_trains_on_the_gpu_worker(cluster, tiny_dataset, tmp_path):
     c, faults = cluster
     c.add_worker(name="gpu0", resources="GPU=1")
