@@ -33,7 +33,9 @@ from labelfactory.learning import (
     BoxSet, FrameBatches, HistoryLog, history_summary, is_train_frame, pseudo_labels, save_artifact, seen_gt,
     tables_by_frame, training_schedule,
 )
-from labelfactory.models import InputSpec, LocalQueries, TeacherConfig, TrainConfig, build_model, make_local_queries, make_sample, train
+from labelfactory.models import (
+    InputSpec, LocalQueries, TeacherConfig, TrainConfig, build_model, make_local_queries, make_sample, train,
+)
 from labelfactory.models.grid import BEVGrid
 from labelfactory.runtime.stage import FitContext, Stage
 
@@ -67,8 +69,12 @@ class LocalJitter(Section):
 
 
 class TeacherStageConfig(Section):
-    """``model``/``train``: the network and the loop. ``pseudo_min_score``: unseen GBS proposals at
-    or above it join the global targets. ``min_gt_points``: seen GT needs this many LiDAR points."""
+    """``model``/``train``: the network and the loop (``epochs`` passes over the training frames, at
+    most ``train.steps`` steps; 0 = exactly ``train.steps``). ``pseudo_min_score``: unseen GBS
+    proposals at or above it join the global targets (0.2: on a separate development dataset,
+    synthetic seed 5, unseen proposals under 0.2 were 1-19 % correct at 2 m, above it 52-73 %).
+    ``max_seen_overlap``: pseudo labels with a larger BEV IoU with seen GT are dropped.
+    ``min_gt_points``: seen GT needs this many LiDAR points to be a global target."""
 
     model: TeacherConfig = BUDGET_MODEL
     train: TrainConfig = TrainConfig(steps=800, lr=2e-3, warmup_steps=50, checkpoint_every=100)

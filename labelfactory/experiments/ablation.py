@@ -5,8 +5,8 @@ variants that differ only in their unseen-class supervision:
 
 (a) seen GT only, (b) seen GT + GBS pseudo labels, (c) seen GT + the fused pool, (d) (c) + HPD.
 
-Layout: the base run (``run.dir``) computes every shared stage once (ingest ... fuse,
-teacher_heatmaps). Each variant is its own run directory ``<run.dir>/ablation/<variant>/`` whose
+Layout: the base run (``run.dir``) computes every stage the student needs once (ingest, detect2d,
+gbs, match, teacher, refine, teacher_heatmaps, fuse). Each variant is its own run directory ``<run.dir>/ablation/<variant>/`` whose
 shared stage directories are hard links of the base run's (``cp -al``: manifests name files
 relative to their stage directory, so the runner finds them fresh), and whose config differs only
 in the variant's ``student`` keys; the runner then trains that student and runs ``predict``. A
@@ -131,20 +131,17 @@ def variant_config(config, variant: Variant, run_dir: Path):
     return config_from_dict(data)
 
 
-def _run(config, only: list[str] | None, console=None) -> None:
-    """Run the named stages (all when None); ``only`` lists whole DAG prefixes in registry order, so
-    every stage the runner walks past on the way is a target."""
+def _run(config, console=None, **selection) -> None:
     runner = Runner(config, console=console)
     try:
-        runner.run(only=only)
+        runner.run(**selection)
     finally:
         runner.close()
 
 
 def shared_stages(runner: Runner) -> list[str]:
-    """Every registered stage that is not the student or downstream of it, in registry order."""
-    variant = {*VARIANT_STAGES, *runner.downstream("student")}
-    return [n for n in runner.stages if n not in variant]
+    """The stages the student needs, minus the variant stages: what every variant shares."""
+    return [n for n in runner.upstream_closure("student") if n not in VARIANT_STAGES]
 
 
 def run_ablation(config, variants: tuple[Variant, ...] = VARIANTS, out_dir: Path | None = None,
@@ -155,7 +152,7 @@ def run_ablation(config, variants: tuple[Variant, ...] = VARIANTS, out_dir: Path
     shared = shared_stages(Runner(config, console=console))
     t0 = time.time()
     with PeakMemory() as base_mem:
-        _run(config, shared, console)
+        _run(config, console, only=shared)
     base_seconds = time.time() - t0
     frames_tbl = read_stage(base / "ingest")
     frames = val_frames(frames_tbl, config.holdout)
@@ -170,7 +167,7 @@ def run_ablation(config, variants: tuple[Variant, ...] = VARIANTS, out_dir: Path
         vcfg = variant_config(config, variant, vdir)
         t0 = time.time()
         with PeakMemory() as mem:
-            _run(vcfg, None, console)  # shared stages are fresh links; student and predict run
+            _run(vcfg, console, until="predict")  # shared stages are fresh links; student and predict run
         seconds = time.time() - t0
         metrics = eval_tables(frames_tbl, read_stage(vdir / "predict"), frames)
         info = json.loads((vdir / "student" / "artifact" / "model.json").read_text())
