@@ -240,7 +240,7 @@ def experiment_ablation(
 def eval_cmd(
     config: ConfigOpt = None,
     set_: SetOpt = None,
-    stage: Annotated[str, typer.Option("--stage", help="stage whose boxes are scored (student_infer, fuse, gbs, ...)")] = "fuse",
+    stage: Annotated[str, typer.Option("--stage", help="stage whose boxes are scored (predict, fuse, gbs, ...)")] = "fuse",
     out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/eval_STAGE)")] = None,
 ):
     """nuScenes mAP / NDS (devkit-exact), AP on seen and unseen classes, per-class table."""
