@@ -23,16 +23,46 @@ from pathlib import Path
 from typing import Any, Literal
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
 
 from labelfactory.classes import Split, get_split
 from labelfactory.errors import ConfigError
 
 
+def overlay_defaults(default: BaseModel, value: dict) -> dict:
+    """``value`` (a partial dict) laid over the fields of ``default``, recursing into sub-models:
+    ``{"hpd": {"enabled": False}}`` over a student model changes that one flag and keeps every
+    other field of ``default`` (not of the model class)."""
+    out: dict[str, Any] = {name: getattr(default, name) for name in type(default).model_fields}
+    for key, v in value.items():
+        cur = out.get(key)
+        field = type(default).model_fields.get(key)
+        if isinstance(cur, BaseModel) and isinstance(v, dict) and field is not None and field.annotation is type(cur):
+            out[key] = overlay_defaults(cur, v)
+        else:
+            out[key] = v
+    return out
+
+
 class Section(BaseModel):
-    """Base of every config section: unknown keys are errors."""
+    """Base of every config section: unknown keys are errors. A sub-model field given as a partial
+    table (``[teacher.model]`` with one key, or ``--set teacher.model.lidar=false``) overrides only
+    those keys of the field's *default* (e.g. the teacher's 2-core budget model), not of the model
+    class's own defaults."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _overlay_sub_model_defaults(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        out = dict(data)
+        for name, field in cls.model_fields.items():
+            default, value = field.default, out.get(name)
+            if isinstance(default, BaseModel) and isinstance(value, dict) and field.annotation is type(default):
+                out[name] = overlay_defaults(default, value)
+        return out
 
 
 class RunSection(Section):

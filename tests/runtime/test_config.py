@@ -64,3 +64,20 @@ def test_stage_hash_depends_on_own_section_and_uses_only():
     base = stage_config_hash(cfg, "ingest", ("dataset",))
     assert stage_config_hash(load_config(None, ["run.shard_size=99"]), "ingest", ("dataset",)) == base
     assert stage_config_hash(load_config(None, ["dataset.max_frames=3"]), "ingest", ("dataset",)) != base
+
+
+def test_partial_sub_model_overrides_only_its_keys(tmp_path):
+    """``[teacher.model]`` / ``--set teacher.model.x`` change that key of the stage's budget model;
+    the rest stays the stage default, not the model class's defaults (which are a larger model)."""
+    base = load_config(None)
+    path = tmp_path / "c.toml"
+    path.write_text("[teacher.model]\nlidar = false\n\n[teacher.model.grid]\ncell = 0.8\n")
+    cfg = load_config(path, ["student.model.hpd.enabled=false"])
+    assert cfg.teacher.model.lidar is False and cfg.teacher.model.grid.cell == 0.8
+    expect = base.teacher.model.model_dump() | {"lidar": False, "grid": base.teacher.model.grid.model_dump() | {"cell": 0.8}}
+    assert cfg.teacher.model.model_dump() == expect
+    assert cfg.student.model.model_dump() == base.student.model.model_dump() | {
+        "hpd": base.student.model.hpd.model_dump() | {"enabled": False}}
+    assert base.teacher.model.image_width != type(base.teacher.model)().image_width  # the check can fail
+    with pytest.raises(ConfigError, match="teacher.model.lidr: unknown key"):
+        load_config(None, ["teacher.model.lidr=true"])
