@@ -116,6 +116,12 @@ def check_class(name: str, where: str | None = None) -> str:
     return name
 
 
+#: Classes whose heading is defined only up to a half turn (nuScenes AOE uses period pi).
+HALF_TURN_SYMMETRIC: frozenset[str] = frozenset({"barrier"})
+#: Classes without a heading at all (nuScenes ignores their orientation error).
+HEADINGLESS: frozenset[str] = frozenset({"traffic_cone"})
+
+
 @dataclass(frozen=True)
 class Split:
     """A seen/unseen partition of :data:`CLASSES`."""

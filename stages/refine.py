@@ -1,7 +1,7 @@
 """refine: the frozen teacher's two label sources for unseen classes (rows of ``schemas.LABELS``).
 
-Per frame, one forward pass of the teacher with the frame's **unseen-class** GBS proposals as
-local queries:
+Per frame, one forward pass of the teacher with all the frame's GBS proposals as local queries
+(the query set it was trained with); rows are written for the **unseen-class** ones:
 
 * ``source = "local"``: each in-range proposal rectified by the local stream (box correction),
   ``parents = [proposal_id]``. Class: ``local_class = "gbs"`` keeps the 2D detector's class,
@@ -76,18 +76,20 @@ def run_frame(ctx: FrameContext) -> pa.Table:
     cfg: RefineConfig = ctx.cfg
     teacher, spec, unseen = ctx.state
     proposals = BoxSet.from_table(ctx.inputs["gbs"], source="gbs")
-    proposals = proposals.select(np.isin(proposals.classes, [CLASSES[i] for i in unseen]))
+    # All proposals are queries (the teacher was trained with every proposal of a frame as context);
+    # only the unseen-class ones are written.
     queries = make_local_queries(proposals.boxes, list(proposals.classes), where=f"frame {ctx.frame_id}")
     pred = teacher.predict(collate([make_sample(ctx.frame, spec, local=queries)]))[0]
     parts = [global_rows(ctx.frame_id, pred.detections, unseen, cfg)]
-    if len(proposals):
-        parts.insert(0, local_rows(ctx.frame_id, proposals, pred.refined, unseen, cfg))
+    is_unseen = np.isin(proposals.classes, [CLASSES[i] for i in unseen])
+    if is_unseen.any():
+        parts.insert(0, local_rows(ctx.frame_id, proposals.select(is_unseen), pred.refined.select(is_unseen), unseen, cfg))
     return pa.concat_tables(parts)
 
 
 STAGE = Stage(
     name="refine",
-    version="1",
+    version="2",
     kind="map",
     config_type=RefineConfig,
     inputs=("ingest", "gbs", "teacher"),

@@ -5,10 +5,11 @@ Training frames are the scenes ``holdout`` does not reserve for validation. Per 
 * **global stream** targets: the mixed pool — seen-class GT (with LiDAR support) plus the
   unseen-class GBS proposals scoring ``>= pseudo_min_score`` that do not overlap seen GT
   (pseudo labels; their classification weight is ``model.unseen_cls_weight``, 0.45);
-* **local stream** queries: the seen-class GBS proposals; a proposal matched to a seen GT box by
-  ``match`` (``proposal_id -> gt_id``, best 2D IoU when several) learns that box and class,
-  unmatched ones learn "background" (see :mod:`labelfactory.models.teacher`); plus
-  ``local_jitter.copies`` randomly jittered copies of every seen GT box (:class:`LocalJitter`).
+* **local stream** queries: all GBS proposals (as in ``refine``); a proposal matched to a seen GT
+  box by ``match`` (``proposal_id -> gt_id``, best 2D IoU when several) learns that box and class,
+  unmatched seen-class ones learn "background", unseen-class ones carry no target (see
+  :mod:`labelfactory.models.teacher`); plus ``local_jitter.copies`` randomly jittered copies of
+  every seen GT box (:class:`LocalJitter`).
 
 Unseen-class GT is never read (``learning.seen_gt``; a test pins it). ``model.unseen_classes``
 is set from ``classes`` (whatever the section says). Samples are decoded per step from the
@@ -56,9 +57,11 @@ class LocalJitter(Section):
     the evidence. ``copies`` per GT box; centre noise (m, x/y; a third of it along z), log-size
     noise, yaw noise (rad) and the probability of a heading flip (pi), all zero-mean.
 
-    Off by default: on synthetic novel4 (README, ``report pool``) two copies per box made the
+    Off by default: on synthetic novel4 (README, ``report pool``) two copies per box made the first
     local stream's centre corrections worse on held-out seen classes (0.24 -> 0.29 m) and did not
-    help unseen ones; at 1.6 m BEV cells the pooled box feature cannot localise random offsets.
+    help unseen ones (at 1.6 m BEV cells the pooled box feature cannot localise random offsets);
+    with the box-frame code, flip logit and point encoding they made the unseen paired errors worse
+    again (scale 0.23 -> 0.27, yaw 0.58 -> 0.68 rad).
     """
 
     copies: int = Field(default=0, ge=0)
@@ -114,25 +117,27 @@ def jittered(gt_boxes: np.ndarray, jitter: LocalJitter, key: str) -> tuple[np.nd
     return out, src
 
 
-def local_queries(frame: Frame, proposals: BoxSet, matches, gt, split, jitter: LocalJitter | None = None,
+def local_queries(frame: Frame, proposals: BoxSet, matches, gt, jitter: LocalJitter | None = None,
                   jitter_gt=None, seed: int = 0) -> LocalQueries:
-    """Seen-class GBS proposals with their matched seen GT box (NaN row where unmatched), plus
-    ``jitter.copies`` jittered copies of each ``jitter_gt`` box, matched to it."""
-    seen = proposals.select(np.array([split.is_seen(c) for c in proposals.classes], dtype=bool))
+    """Every GBS proposal of the frame as a local query — the same query set the frozen teacher sees
+    in ``refine``, so DEC_phi's self-attention context is the same in training and inference — with
+    its matched seen GT box (NaN row where unmatched: seen-class proposals learn "background",
+    unseen-class ones, never matched, get no local loss), plus ``jitter.copies`` jittered copies of
+    each ``jitter_gt`` box, matched to it."""
     best: dict[str, tuple[float, str]] = {}
     m = matches.to_pydict()
     for pid, gid, iou in zip(m["proposal_id"], m["gt_id"], m["iou"]):
         if pid and (pid not in best or iou > best[pid][0]):
             best[pid] = (iou, gid)
     row_of = {str(g): i for i, g in enumerate(gt.ids)}
-    targets = np.full((len(seen), 7), np.nan)
-    names: list[str | None] = [None] * len(seen)
-    for k, pid in enumerate(seen.ids):
+    targets = np.full((len(proposals), 7), np.nan)
+    names: list[str | None] = [None] * len(proposals)
+    for k, pid in enumerate(proposals.ids):
         hit = best.get(pid)
         if hit is not None and hit[1] in row_of:
             targets[k] = gt.boxes[row_of[hit[1]]]
             names[k] = str(gt.classes[row_of[hit[1]]])
-    boxes, classes = seen.boxes, [*map(str, seen.classes)]
+    boxes, classes = proposals.boxes, [*map(str, proposals.classes)]
     if jitter is not None and jitter.copies and jitter_gt is not None and len(jitter_gt):
         extra, src = jittered(jitter_gt.boxes, jitter, f"{seed}:{frame.frame_id}")
         boxes, targets = np.concatenate([boxes, extra]), np.concatenate([targets, jitter_gt.boxes[src]])
@@ -157,7 +162,7 @@ def training_items(ctx: FitContext, cfg: TeacherStageConfig) -> list[TeacherItem
         pseudo = pseudo_labels(proposals, split, cfg.pseudo_min_score, targets.boxes, cfg.max_seen_overlap)
         items.append(TeacherItem(
             frame, np.concatenate([targets.boxes, pseudo.boxes]), [*map(str, targets.classes), *map(str, pseudo.classes)],
-            local_queries(frame, proposals, match[frame.frame_id], gt, split, cfg.local_jitter, targets, cfg.seed),
+            local_queries(frame, proposals, match[frame.frame_id], gt, cfg.local_jitter, targets, cfg.seed),
         ))
     if not items:
         raise StageError("no training frames for the teacher", where="holdout",
@@ -189,7 +194,7 @@ def fit(ctx: FitContext) -> None:
 
 STAGE = Stage(
     name="teacher",
-    version="1",
+    version="2",
     kind="fit",
     config_type=TeacherStageConfig,
     inputs=("ingest", "gbs", "match"),

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Mapping
 
-from labelfactory.classes import CLASSES
+from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC  # noqa: F401 - AOE uses period pi for these
 from labelfactory.errors import ConfigError
 
 #: The 8 nuScenes attribute names a box may carry ('' means "no attribute").
@@ -44,9 +44,6 @@ TP_EXCLUSIONS: Mapping[str, frozenset[str]] = MappingProxyType(
         "barrier": frozenset({"attr_err", "vel_err"}),
     }
 )
-
-#: Classes whose orientation is only defined up to 180 degrees (AOE uses period pi).
-HALF_TURN_SYMMETRIC: frozenset[str] = frozenset({"barrier"})
 
 #: ``detection_cvpr_2019`` evaluation ranges in metres (xy distance to the ego vehicle).
 CVPR_2019_CLASS_RANGE: Mapping[str, float] = MappingProxyType(

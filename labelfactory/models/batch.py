@@ -49,7 +49,7 @@ class InputSpec:
 
     @classmethod
     def for_teacher(cls, cfg: TeacherConfig, cameras: tuple[str, ...] | None = None) -> "InputSpec":
-        return cls(cfg.grid, (cfg.image_width, cfg.image_height), cfg.lidar, cfg.max_points, cameras)
+        return cls(cfg.grid, (cfg.image_width, cfg.image_height), cfg.needs_points, cfg.max_points, cameras)
 
     @classmethod
     def for_student(cls, cfg: StudentConfig) -> "InputSpec":

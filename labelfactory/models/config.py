@@ -71,9 +71,20 @@ class TeacherConfig(_Model):
     cls_weight: float = 1.0
     box_weight: float = 0.25
     lambda_rect: float = 1.0
+    # Local stream: LiDAR points around each query box (0 = no point encoding), its window
+    # (max(scale x half extent, half extent + margin metres) per axis).
+    local_points: int = 64
+    local_window_scale: float = 1.5
+    local_window_margin: float = 1.0
+    # Where the centre/size part of the local correction comes from: DEC_phi's output, or a head on
+    # the box-normalised point encoding alone (scale-free evidence, no class appearance). Neither
+    # transfers to unseen classes on synthetic novel4 (README, "The label pool"); "points" is the
+    # default because it also learns the seen classes' headings best (trailer yaw 3.08 -> 0.52 rad).
+    local_geometry: Literal["decoder", "points"] = "points"
     # Inference.
     score_threshold: float = 0.05
     max_log_scale: float = 2.0  # local corrections scale sizes by at most exp(±this)
+    flip_threshold: float = 0.5  # a local box turns a half turn when P(flip) exceeds this
 
     @field_validator("unseen_classes")
     @classmethod
@@ -82,6 +93,11 @@ class TeacherConfig(_Model):
 
     @model_validator(mode="after")
     def _check(self) -> "TeacherConfig":
+        if self.local_geometry == "points" and self.local_points == 0:
+            raise ValueError("local_geometry='points' needs local_points > 0")
+        if self.local_points < 0 or self.local_window_scale < 1 or self.local_window_margin < 0:
+            raise ValueError("local_points must be >= 0, local_window_scale >= 1 and local_window_margin >= 0, got "
+                             f"{self.local_points}, {self.local_window_scale}, {self.local_window_margin}")
         if self.bev_channels % 4:
             raise ValueError(f"bev_channels must be a multiple of 4, got {self.bev_channels}")
         if self.bev_channels % self.decoder_heads:
@@ -96,13 +112,18 @@ class TeacherConfig(_Model):
         base = dict(
             grid=BEVGrid.tiny(), image_width=64, image_height=32, image_encoder_width=8, image_features=8,
             lift_heights=4, bev_channels=16, bev_levels=1, lidar_z_bins=4, max_points=4000, num_queries=16,
-            decoder_layers=1, decoder_heads=2, decoder_ffn=32, memory_pool=2,
+            decoder_layers=1, decoder_heads=2, decoder_ffn=32, memory_pool=2, local_points=16,
         )
         return cls(**{**base, **overrides})
 
     @property
     def num_classes(self) -> int:
         return len(CLASSES)
+
+    @property
+    def needs_points(self) -> bool:
+        """Whether the model reads LiDAR points (occupancy BEV or the local point encoding)."""
+        return self.lidar or self.local_points > 0
 
     def class_weights(self) -> list[float]:
         """Per-class classification weight: ``unseen_cls_weight`` for unseen classes, else 1."""

@@ -62,3 +62,6 @@ class RefinedBoxes:
     @property
     def class_names(self) -> list[str]:
         return [CLASSES[i] for i in self.labels.tolist()]
+
+    def select(self, mask: np.ndarray) -> "RefinedBoxes":
+        return RefinedBoxes(self.boxes[mask], self.scores[mask], self.labels[mask], self.class_probs[mask], self.in_range[mask])

@@ -11,13 +11,22 @@ class-aware Hungarian matching; losses: sigmoid focal classification (per-class 
 unseen classes by default) and L1 on the box code.
 
 *Local stream* (Seen-Guided Local Query): each GBS box is rasterised on the grid, BEV_t is max-pooled
-over its cells, an embedding of its geometry and the encoding of its centre cell are added, and the
-same DEC_phi predicts class logits and the 8-D correction :data:`LOCAL_CODE`. Supervised by the
-matched seen GT (smooth-L1 + focal), weight ``lambda_rect``: matched proposals learn their GT's class
-and box, unmatched seen-class proposals learn "background", unmatched unseen-class proposals are
-ignored (nothing to judge them against). The geometry embedding (z, log size, yaw of the GBS box) is
-our addition: the correction needs the box it corrects, and it is class-agnostic so it transfers
-to unseen classes.
+over its cells, an embedding of its geometry, an encoding of the LiDAR points around it in its own
+normalised frame (:mod:`labelfactory.models.box_points`) and the encoding of its centre cell are
+added, and the same DEC_phi predicts class logits and the correction :data:`LOCAL_CODE` plus a
+heading-flip logit. Supervised by the matched seen GT (smooth-L1 + focal, BCE for the flip), weight
+``lambda_rect``: matched proposals learn their GT's class and box, unmatched seen-class proposals
+learn "background", unmatched unseen-class proposals are ignored (nothing to judge them against).
+
+The correction has to transfer from seen to unseen classes, so everything it is computed from and
+expressed in is relative to the box, not to a class (our additions to the paper's local query,
+measured in README, ``report pool``): centre offsets are in the box frame in units of the box's own
+length/width/height, the point encoding sees box-normalised coordinates, and the yaw is split the
+way SECOND's direction classifier splits it — a residual modulo a half turn (sin/cos) and a
+binary "the heading points the other way" logit — because GBS headings are mostly right or
+exactly reversed (a front/back coin flip), which a sin/cos regression averages into nonsense.
+Flip and residual-yaw losses are masked for classes whose heading is undefined
+(:data:`~labelfactory.classes.HEADINGLESS`) or half-turn symmetric (no flip).
 """
 
 from __future__ import annotations
@@ -29,10 +38,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from labelfactory.classes import CLASS_INDEX
+from labelfactory.classes import CLASS_INDEX, CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS
 from labelfactory.geometry.boxes import normalize_yaw
 from labelfactory.models.assign import MatchWeights, hungarian_assign, matching_cost
 from labelfactory.models.batch import Batch, LocalQueries
+from labelfactory.models.box_points import BoxPointEncoder, gather_box_points
 from labelfactory.models.config import TeacherConfig
 from labelfactory.models.decoder import QueryDecoder, prediction_head
 from labelfactory.models.detections import Detections, RefinedBoxes
@@ -46,28 +56,52 @@ from labelfactory.models.rasterize import box_cells, box_max_pool
 
 #: Global box code: centre offset in cells from the query's cell centre, z (m), log sizes, yaw sin/cos.
 GLOBAL_CODE: tuple[str, ...] = ("off_x", "off_y", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw")
-#: Local correction: centre offsets (m, lidar frame), log size ratios, sin/cos of the yaw change.
-LOCAL_CODE: tuple[str, ...] = ("dx", "dy", "dz", "log_sl", "log_sw", "log_sh", "sin_dyaw", "cos_dyaw")
+#: Local correction, in the frame of the box it corrects: centre offset along its heading / its
+#: length, across / its width, up / its height; log size ratios; sin/cos of the yaw change modulo a
+#: half turn (in [-pi/2, pi/2]). The half turn itself is the separate flip logit.
+LOCAL_CODE: tuple[str, ...] = ("dx_l", "dy_w", "dz_h", "log_sl", "log_sw", "log_sh", "sin_dyaw", "cos_dyaw")
 
 
-def encode_correction(boxes: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    """The :data:`LOCAL_CODE` correction that turns ``boxes`` into ``targets``, both (M, 7) -> (M, 8)."""
-    dyaw = torch.remainder(targets[:, 6] - boxes[:, 6] + torch.pi, 2 * torch.pi) - torch.pi
-    return torch.cat(
-        [targets[:, :3] - boxes[:, :3], torch.log(targets[:, 3:6] / boxes[:, 3:6]), dyaw.sin()[:, None], dyaw.cos()[:, None]],
-        dim=1,
-    )
+def wrap_angle(a: torch.Tensor | np.ndarray, period: float = 2 * np.pi):
+    """Angles wrapped to ``[-period/2, period/2)``."""
+    return (a + period / 2) % period - period / 2
 
 
-def apply_correction(boxes: np.ndarray, correction: np.ndarray, max_log_scale: float) -> np.ndarray:
-    """Apply :data:`LOCAL_CODE` corrections (M, 8) to ``boxes`` (M, 7); log scales clipped to ±max."""
+def encode_correction(boxes: torch.Tensor, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The :data:`LOCAL_CODE` correction (M, 8) and the flip target (M,) bool that turn ``boxes`` into
+    ``targets`` (both (M, 7)): ``flip`` when the target heading is more than a quarter turn away."""
+    d = targets[:, :2] - boxes[:, :2]
+    c, s = torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6])
+    along, across = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
+    dyaw = wrap_angle(targets[:, 6] - boxes[:, 6])
+    flip = dyaw.abs() > torch.pi / 2
+    res = wrap_angle(dyaw, torch.pi)
+    offsets = torch.stack([along / boxes[:, 3], across / boxes[:, 4], (targets[:, 2] - boxes[:, 2]) / boxes[:, 5]], dim=1)
+    code = torch.cat([offsets, torch.log(targets[:, 3:6] / boxes[:, 3:6]), res.sin()[:, None], res.cos()[:, None]], dim=1)
+    return code, flip
+
+
+def apply_correction(boxes: np.ndarray, correction: np.ndarray, flip: np.ndarray, max_log_scale: float) -> np.ndarray:
+    """Apply :data:`LOCAL_CODE` corrections (M, 8) and half-turn ``flip`` (M,) bool to ``boxes`` (M, 7);
+    log scales clipped to ±``max_log_scale``."""
     b = np.asarray(boxes, dtype=np.float64)
-    c = np.asarray(correction, dtype=np.float64)
+    k = np.asarray(correction, dtype=np.float64)
+    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
+    along, across = k[:, 0] * b[:, 3], k[:, 1] * b[:, 4]
     out = b.copy()
-    out[:, :3] = b[:, :3] + c[:, :3]
-    out[:, 3:6] = b[:, 3:6] * np.exp(np.clip(c[:, 3:6], -max_log_scale, max_log_scale))
-    out[:, 6] = normalize_yaw(b[:, 6] + np.arctan2(c[:, 6], c[:, 7]))
+    out[:, 0] = b[:, 0] + along * c - across * s
+    out[:, 1] = b[:, 1] + along * s + across * c
+    out[:, 2] = b[:, 2] + k[:, 2] * b[:, 5]
+    out[:, 3:6] = b[:, 3:6] * np.exp(np.clip(k[:, 3:6], -max_log_scale, max_log_scale))
+    out[:, 6] = normalize_yaw(b[:, 6] + np.arctan2(k[:, 6], k[:, 7]) + np.pi * np.asarray(flip, dtype=bool))
     return out
+
+
+def heading_masks() -> tuple[torch.Tensor, torch.Tensor]:
+    """Per class (C,) bool: whether the yaw is defined at all, and whether its half turn (flip) is."""
+    yaw = torch.tensor([c not in HEADINGLESS for c in CLASSES])
+    flip = torch.tensor([c not in HEADINGLESS and c not in HALF_TURN_SYMMETRIC for c in CLASSES])
+    return yaw, flip
 
 
 def box_geometry(boxes: torch.Tensor) -> torch.Tensor:
@@ -88,10 +122,12 @@ class GlobalOutput:
 @dataclass
 class LocalOutput:
     """Local-stream output over all frames' proposals concatenated (M rows): ``logits`` (M, C),
-    ``correction`` (M, 8), ``batch_index`` (M,), ``has_cells`` (M,) bool, ``boxes`` (M, 7) inputs."""
+    ``correction`` (M, 8) in :data:`LOCAL_CODE`, ``flip_logit`` (M,), ``batch_index`` (M,),
+    ``has_cells`` (M,) bool, ``boxes`` (M, 7) inputs."""
 
     logits: torch.Tensor
     correction: torch.Tensor
+    flip_logit: torch.Tensor
     batch_index: torch.Tensor
     has_cells: torch.Tensor
     boxes: torch.Tensor
@@ -136,13 +172,22 @@ class BEVTeacher(nn.Module):
         self.decoder = QueryDecoder(ch, cfg.decoder_layers, cfg.decoder_heads, cfg.decoder_ffn, cfg.decoder_kind)
         self.cls_head = prediction_head(ch, C, PRIOR_BIAS)
         self.global_box_head = prediction_head(ch, 8)
-        self.local_box_head = prediction_head(ch, 8, [0.0] * 7 + [1.0])
+        self.box_point_encoder = BoxPointEncoder(ch) if cfg.local_points else None
+        self.evidence_head = prediction_head(ch, 6, 0.0) if cfg.local_geometry == "points" else None
+        if self.evidence_head is not None:
+            with torch.no_grad():
+                self.evidence_head[-1].weight.mul_(0.01)
+        # Identity correction (sin 0, cos 1) and a flip prior of sigmoid(-2) = 0.12.
+        self.local_box_head = prediction_head(ch, 9, [0.0] * 7 + [1.0, -2.0])
         with torch.no_grad():
             self.local_box_head[-1].weight.mul_(0.01)  # start near the identity correction
         self.register_buffer("class_weight", torch.tensor(cfg.class_weights()), persistent=False)
         unseen = torch.zeros(C, dtype=torch.bool)
         unseen[[CLASS_INDEX[c] for c in cfg.unseen_classes]] = True
         self.register_buffer("unseen_mask", unseen, persistent=False)
+        yaw_defined, flip_defined = heading_masks()
+        self.register_buffer("yaw_defined", yaw_defined, persistent=False)
+        self.register_buffer("flip_defined", flip_defined, persistent=False)
         # Encodings of the pooled memory cells, at their centres in full-grid cell coordinates.
         H, W = cfg.grid.shape
         p = cfg.memory_pool
@@ -188,8 +233,9 @@ class BEVTeacher(nn.Module):
         x = self.decoder(q, pos, valid, *memory)
         return GlobalOutput(peaks, self.cls_head(x), self.global_box_head(x))
 
-    def local_stream(self, bev: torch.Tensor, local: list[LocalQueries | None], memory) -> LocalOutput | None:
+    def local_stream(self, bev: torch.Tensor, batch: Batch, memory) -> LocalOutput | None:
         """Seen-Guided Local Query on every frame's GBS boxes (None when the batch has none)."""
+        local = batch.local
         counts = [0 if q is None else len(q) for q in local]
         if sum(counts) == 0:
             return None
@@ -197,6 +243,15 @@ class BEVTeacher(nn.Module):
         batch_index = torch.repeat_interleave(torch.arange(len(local)), torch.tensor(counts))
         pooled, has_cells = box_max_pool(bev, box_cells(boxes, self.grid), batch_index)
         q = pooled + self.geometry_embed(box_geometry(boxes))
+        if self.box_point_encoder is not None:
+            if batch.points is None:
+                raise ValueError("teacher.local_points is on but the batch has no points; build samples with "
+                                 "InputSpec.for_teacher(cfg)")
+            cfg = self.cfg
+            bp = gather_box_points(batch.points, batch.point_batch, boxes, batch_index, cfg.local_points,
+                                   cfg.local_window_scale, cfg.local_window_margin)
+            point_feat = self.box_point_encoder(bp)
+            q = q + point_feat
         centre_cell = torch.floor(self.grid.world_to_cell(boxes[:, :2])) + 0.5
         pos = sinusoidal_2d(centre_cell, self.cfg.bev_channels, self.grid.shape)
         # Pad to (B, M_max, ch) so that DEC_phi's self-attention stays within a frame.
@@ -209,14 +264,18 @@ class BEVTeacher(nn.Module):
         pos_pad[batch_index, slot] = pos
         valid[batch_index, slot] = True
         x = self.decoder(q_pad, pos_pad, valid, *memory)[batch_index, slot]
-        return LocalOutput(self.cls_head(x), self.local_box_head(x), batch_index, has_cells, boxes)
+        box_out = self.local_box_head(x)
+        correction = box_out[:, :8]
+        if self.evidence_head is not None:  # centre and size from the point evidence alone
+            correction = torch.cat([self.evidence_head(point_feat), box_out[:, 6:8]], dim=1)
+        return LocalOutput(self.cls_head(x), correction, box_out[:, 8], batch_index, has_cells, boxes)
 
     def forward(self, batch: Batch) -> TeacherOutput:
         bev = self.bev_features(batch)
         heatmap_logits = self.heatmap_head(bev)
         memory = self._memory(bev)
         return TeacherOutput(bev, heatmap_logits, self.global_stream(bev, heatmap_logits, memory),
-                             self.local_stream(bev, batch.local, memory))
+                             self.local_stream(bev, batch, memory))
 
     # ------------------------------------------------------------------ decoding
 
@@ -244,9 +303,9 @@ class BEVTeacher(nn.Module):
         parts = {"heatmap": hm_loss, "global_cls": g_cls, "global_box": g_box}
         total = cfg.heatmap_weight * hm_loss + cfg.cls_weight * g_cls + cfg.box_weight * g_box
         if out.local is not None:
-            l_cls, l_box = self._local_loss(out.local, batch)
-            parts.update(local_cls=l_cls, local_box=l_box)
-            total = total + cfg.lambda_rect * (l_cls + l_box)
+            l_cls, l_box, l_flip = self._local_loss(out.local, batch)
+            parts.update(local_cls=l_cls, local_box=l_box, local_flip=l_flip)
+            total = total + cfg.lambda_rect * (l_cls + l_box + l_flip)
         logged = {k: float(v.detach()) for k, v in parts.items()}
         logged["matched"] = float(n_pos)
         return total, logged
@@ -282,7 +341,8 @@ class BEVTeacher(nn.Module):
         box_loss = masked_l1(pred, code_t, torch.ones_like(pred)) / norm
         return cls_loss, box_loss, n_pos
 
-    def _local_loss(self, out: LocalOutput, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    def _local_loss(self, out: LocalOutput, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Local classification, box (:data:`LOCAL_CODE`) and flip losses, normalised by the matches."""
         frames = [q for q in batch.local if q is not None and len(q)]
         matched = torch.from_numpy(np.concatenate([q.matched for q in frames])) & out.has_cells
         t_labels = torch.from_numpy(np.concatenate([q.target_labels for q in frames]))
@@ -297,12 +357,18 @@ class BEVTeacher(nn.Module):
         norm = max(int(matched.sum()), 1)
         cls_loss = sigmoid_focal_loss(out.logits, cls_target, use * self.class_weight) / norm
         if rows.numel() == 0:
-            return cls_loss, out.correction.sum() * 0.0
+            zero = out.correction.sum() * 0.0 + out.flip_logit.sum() * 0.0
+            return cls_loss, zero, zero
         targets = torch.from_numpy(np.concatenate([q.target_boxes for q in frames])).to(out.boxes.dtype)
-        code_t = encode_correction(out.boxes[rows], targets[rows])
-        pred = out.correction[rows]
-        box_loss = masked_smooth_l1(pred, code_t, torch.ones_like(pred)) / norm
-        return cls_loss, box_loss
+        code_t, flip_t = encode_correction(out.boxes[rows], targets[rows])
+        labels = t_labels[rows]
+        weight = torch.ones_like(code_t)
+        weight[:, 6:8] = self.yaw_defined[labels].to(weight.dtype)[:, None]
+        box_loss = masked_smooth_l1(out.correction[rows], code_t, weight) / norm
+        flip_w = self.flip_defined[labels].to(code_t.dtype)
+        flip_loss = (F.binary_cross_entropy_with_logits(out.flip_logit[rows], flip_t.to(code_t.dtype), reduction="none")
+                     * flip_w).sum() / norm
+        return cls_loss, box_loss, flip_loss
 
     # ------------------------------------------------------------------ inference
 
@@ -354,13 +420,17 @@ class BEVTeacher(nn.Module):
             return result
         probs = torch.sigmoid(out.logits).numpy().astype(np.float32)
         corr = out.correction.double().numpy()
+        flip = (torch.sigmoid(out.flip_logit) > self.cfg.flip_threshold).numpy()
         has = out.has_cells.numpy()
         bidx = out.batch_index.numpy()
         for b, q in enumerate(batch.local):
             if q is None or len(q) == 0:
                 continue
             rows = np.flatnonzero(bidx == b)
-            boxes = np.where(has[rows, None], apply_correction(q.boxes, corr[rows], self.cfg.max_log_scale), q.boxes)
+            c = corr[rows].copy()
+            c[~self.yaw_defined[q.labels].numpy(), 6:8] = (0.0, 1.0)  # no heading: keep the GBS yaw
+            f = flip[rows] & self.flip_defined[q.labels].numpy()
+            boxes = np.where(has[rows, None], apply_correction(q.boxes, c, f, self.cfg.max_log_scale), q.boxes)
             p = np.where(has[rows, None], probs[rows], 0.0).astype(np.float32)
             result[b] = RefinedBoxes(boxes, p[np.arange(rows.size), q.labels], q.labels.copy(), p, has[rows].copy())
         return result

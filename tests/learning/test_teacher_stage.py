@@ -40,13 +40,13 @@ def test_local_queries_take_the_best_matched_seen_gt():
     props = _proposals([[10.5, 0, 0, 4, 2, 1.5, 0], [21, 5, 0, 4, 2, 1.5, 0], [15, 0, 0, 4, 2, 1.5, 0], [30, 0, 0, 7, 2.5, 3, 0]],
                        ["car", "car", "car", "truck"])
     matches = _matches([("p0", "g0", 0.8), ("p1", "g0", 0.4), ("p1", "g1", 0.7), ("", "g1", 0.9)])
-    split = get_split("novel4")
-    q = teacher_stage.local_queries(fr, props, matches, fr.gt.select(np.array([True, True, False])), split)
-    assert len(q) == 3  # the unseen (truck) proposal is not a local query
-    assert q.matched.tolist() == [True, True, False]
+    q = teacher_stage.local_queries(fr, props, matches, fr.gt.select(np.array([True, True, False])))
+    assert len(q) == 4  # every proposal is a query (the context refine gives the frozen teacher) ...
+    assert q.matched.tolist() == [True, True, False, False]  # ... the unseen (truck) one without a target
     np.testing.assert_array_equal(q.target_boxes[0], gt_boxes[0])
     np.testing.assert_array_equal(q.target_boxes[1], gt_boxes[1])  # best IoU wins
-    assert np.isnan(q.target_boxes[2]).all() and q.target_labels[2] == -1
+    assert np.isnan(q.target_boxes[2:]).all() and q.target_labels[2:].tolist() == [-1, -1]
+    assert q.labels[3] == CLASSES.index("truck")
 
 
 @pytest.fixture(scope="module")
@@ -100,9 +100,13 @@ def test_training_targets_and_falling_losses(learning_config, upstream, tmp_path
         assert it.boxes.shape == (len(it.classes), 7)
         gt_ids = set(it.frame.gt.ids.tolist())
         assert set(it.classes) <= set(split.seen) | set(split.unseen)
-        assert all(split.is_seen(CLASSES[i]) for i in it.local.labels)  # local queries: seen-class GBS boxes
+        # Every GBS box is a local query (the inference context); only seen-class ones carry a target.
+        unseen_query = np.array([not split.is_seen(CLASSES[i]) for i in it.local.labels], bool)
+        assert not it.local.matched[unseen_query].any()
+        assert all(split.is_seen(CLASSES[i]) for i in it.local.target_labels[it.local.matched])
         assert it.local.target_boxes.shape == (len(it.local), 7) and gt_ids
     assert sum(int(it.local.matched.sum()) for it in items) > 0
+    assert any(not split.is_seen(CLASSES[i]) for it in items for i in it.local.labels)
     assert any(c in split.unseen for it in items for c in it.classes)  # GBS pseudo labels join the global targets
     teacher_stage.fit(ctx)
     info = json.loads((ctx.out_dir / "model.json").read_text())
@@ -163,13 +167,12 @@ def test_jittered_gt_queries_are_seeded_and_matched_to_their_gt():
     fr = frame(gt_boxes, ["car", "pedestrian"])
     props = _proposals([[10.5, 0, 0, 4, 2, 1.5, 0]], ["car"])
     jitter = teacher_stage.LocalJitter(copies=3)
-    split = get_split("novel4")
-    q = teacher_stage.local_queries(fr, props, _matches([("p0", "g0", 0.8)]), fr.gt, split, jitter, fr.gt, seed=1)
+    q = teacher_stage.local_queries(fr, props, _matches([("p0", "g0", 0.8)]), fr.gt, jitter, fr.gt, seed=1)
     assert len(q) == 1 + 2 * 3 and q.matched.all()
     np.testing.assert_array_equal(q.target_boxes[1:4], np.tile(gt_boxes[0], (3, 1)))
     assert [CLASSES[i] for i in q.labels[4:]] == ["pedestrian"] * 3
     assert not np.allclose(q.boxes[1:], q.target_boxes[1:])
-    again = teacher_stage.local_queries(fr, props, _matches([("p0", "g0", 0.8)]), fr.gt, split, jitter, fr.gt, seed=1)
+    again = teacher_stage.local_queries(fr, props, _matches([("p0", "g0", 0.8)]), fr.gt, jitter, fr.gt, seed=1)
     np.testing.assert_array_equal(q.boxes, again.boxes)
-    other = teacher_stage.local_queries(fr, props, _matches([("p0", "g0", 0.8)]), fr.gt, split, jitter, fr.gt, seed=2)
+    other = teacher_stage.local_queries(fr, props, _matches([("p0", "g0", 0.8)]), fr.gt, jitter, fr.gt, seed=2)
     assert not np.array_equal(q.boxes, other.boxes)

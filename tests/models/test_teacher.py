@@ -48,8 +48,13 @@ def test_lidar_option_and_mlp_decoder():
     assert batch.points is not None
     loss, _ = model.training_loss(batch)
     assert torch.isfinite(loss)
+    no_points = TeacherConfig.tiny(local_points=0, local_geometry="decoder")
+    assert not InputSpec.for_teacher(no_points).load_points
     with pytest.raises(ValueError, match="no points"):
-        model(collate([sample(0)]))
+        model(collate([sample(0, no_points)]))
+    local = lambda b, n: make_local_queries(b[:2], n[:2], b[:2], n[:2])  # noqa: E731
+    with pytest.raises(ValueError, match="local_points is on"):
+        build_model(CFG, 0)(collate([sample(0, no_points, local)]))
 
 
 def test_overfits_one_batch():
@@ -68,12 +73,16 @@ def test_overfits_one_batch():
 
 
 def test_local_refinement_learns_a_constant_offset():
-    shift = np.array([0.6, -0.4, 0.2])
+    shift = np.array([0.15, -0.2, 0.1])  # along the heading / length, across / width, up / height
     scale = np.array([0.8, 1.15, 1.0])
 
-    def gbs(gt, names):  # systematically wrong proposals: shifted, mis-sized, rotated by -0.25 rad
+    def gbs(gt, names):  # systematically wrong proposals: shifted in their frame, mis-sized, rotated by -0.25 rad
         b = gt.copy()
-        b[:, :3] -= shift
+        c, s = np.cos(gt[:, 6]), np.sin(gt[:, 6])
+        along, across = shift[0] * gt[:, 3], shift[1] * gt[:, 4]
+        b[:, 0] -= along * c - across * s
+        b[:, 1] -= along * s + across * c
+        b[:, 2] -= shift[2] * gt[:, 5]
         b[:, 3:6] *= scale
         b[:, 6] -= 0.25
         return make_local_queries(b, names, gt, names)
@@ -93,6 +102,31 @@ def test_local_refinement_learns_a_constant_offset():
     assert yaw_err(refined.boxes) < 0.25 * yaw_err(before)
     assert refined.in_range.all() and refined.class_probs.shape == (4, C)
     assert np.allclose(refined.scores, refined.class_probs[np.arange(4), refined.labels])
+
+
+def test_local_stream_learns_reversed_headings_but_never_flips_symmetric_classes():
+    def reversed_gbs(gt, names):  # GBS got every heading backwards (the LiDAR front/back coin flip)
+        b = gt.copy()
+        b[:, 6] = b[:, 6] + np.pi
+        return make_local_queries(b, names, gt, names)
+
+    cfg = TeacherConfig.tiny(lambda_rect=4.0)
+    batches = [collate([sample(2 * i, cfg, reversed_gbs), sample(2 * i + 1, cfg, reversed_gbs)]) for i in range(2)]
+    model = build_model(cfg, 0)
+    before = model.refine(batches[0])[0]
+    assert np.allclose(np.cos(before.boxes[:, 6] - batches[0].local[0].boxes[:, 6]), 1.0, atol=0.05)  # flip prior: off
+    train(model, batches, TrainConfig(steps=40, lr=5e-3, warmup_steps=5))
+    held_out = collate([sample(100, cfg, reversed_gbs)])
+    refined = model.refine(held_out)[0]
+    gt, names = held_out.boxes[0], [n for n in held_out.local[0].labels]
+    yaw_err = np.abs(np.angle(np.exp(1j * (refined.boxes[:, 6] - gt[:, 6]))))
+    barrier = np.array([n == CLASS_INDEX["barrier"] for n in names])
+    assert barrier.any() and (~barrier).any()
+    assert np.all(yaw_err[~barrier] < 0.3)  # headed classes: turned back
+    assert np.all(yaw_err[barrier] > np.pi - 0.3)  # a barrier's half turn is the same box: never flipped
+    # A cone has no heading: its GBS yaw is kept as it is.
+    cone = collate([sample(100, cfg, lambda b, n: make_local_queries(b[:1] + [0, 0, 0, 0, 0, 0, 0.7], ["traffic_cone"]))])
+    assert np.isclose(model.refine(cone)[0].boxes[0, 6], cone.local[0].boxes[0, 6], atol=1e-12)
 
 
 def test_predict_api_and_out_of_range_proposals():
@@ -120,10 +154,36 @@ def test_correction_round_trip():
     boxes = np.c_[rng.uniform(-5, 5, (6, 3)), rng.uniform(0.5, 5, (6, 3)), rng.uniform(-np.pi, np.pi, 6)]
     targets = np.c_[boxes[:, :3] + rng.normal(0, 0.5, (6, 3)), boxes[:, 3:6] * rng.uniform(0.7, 1.4, (6, 3)),
                     rng.uniform(-np.pi, np.pi, 6)]
-    code = encode_correction(torch.from_numpy(boxes), torch.from_numpy(targets)).numpy()
-    back = apply_correction(boxes, code, max_log_scale=2.0)
+    code, flip = encode_correction(torch.from_numpy(boxes), torch.from_numpy(targets))
+    code, flip = code.numpy(), flip.numpy()
+    back = apply_correction(boxes, code, flip, max_log_scale=2.0)
     np.testing.assert_allclose(back[:, :6], targets[:, :6], atol=1e-9)
     np.testing.assert_allclose(np.cos(back[:, 6] - targets[:, 6]), 1.0, atol=1e-9)
+    dyaw = np.abs(np.angle(np.exp(1j * (targets[:, 6] - boxes[:, 6]))))
+    np.testing.assert_array_equal(flip, dyaw > np.pi / 2)
+    assert np.all(code[:, 7] >= 0)  # the residual is within a quarter turn
+
+
+def test_correction_is_in_the_box_frame_and_relative_to_its_size():
+    """The same relative error of a small and a large box, turned any way, has the same code."""
+    small = np.array([[3.0, -2.0, -1.0, 2.0, 1.0, 1.5, 0.3]])
+    large = np.array([[-20.0, 7.0, 0.5, 10.0, 5.0, 7.5, 2.4]])
+    codes = []
+    for box in (small, large):
+        yaw = box[0, 6]
+        # 10 % of the length forward, 20 % of the width to the left, 5 % of the height up, reversed heading.
+        shift = 0.1 * box[0, 3] * np.array([np.cos(yaw), np.sin(yaw)]) + 0.2 * box[0, 4] * np.array([-np.sin(yaw), np.cos(yaw)])
+        target = box.copy()
+        target[0, :2] += shift
+        target[0, 2] += 0.05 * box[0, 5]
+        target[0, 3:6] *= [1.2, 0.9, 1.0]
+        target[0, 6] += np.pi + 0.1
+        code, flip = encode_correction(torch.from_numpy(box), torch.from_numpy(target))
+        assert flip.tolist() == [True]
+        codes.append(code.numpy())
+    np.testing.assert_allclose(codes[0], codes[1], atol=1e-9)
+    np.testing.assert_allclose(codes[0][0, :3], [0.1, 0.2, 0.05], atol=1e-9)
+    np.testing.assert_allclose(np.arctan2(codes[0][0, 6], codes[0][0, 7]), 0.1, atol=1e-9)
 
 
 def test_unmatched_unseen_proposals_get_no_local_loss():

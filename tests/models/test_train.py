@@ -23,9 +23,10 @@ STEPS = TrainConfig(steps=6, lr=3e-3, warmup_steps=2, checkpoint_every=2, keep_c
 def teacher_batches():
     out = []
     for seed in (0, 1):
-        frame, boxes, names, images, _ = toy_scene(seed, frame_id=f"f{seed}")
+        frame, boxes, names, images, points = toy_scene(seed, frame_id=f"f{seed}")
         local = make_local_queries(boxes + [0.3, 0, 0, 0, 0, 0, 0], names, boxes, names)
-        out.append(collate([make_sample(frame, InputSpec.for_teacher(TEACHER), boxes, names, local=local, images=images)]))
+        out.append(collate([make_sample(frame, InputSpec.for_teacher(TEACHER), boxes, names, local=local, images=images,
+                                        points=points)]))
     return out
 
 
