@@ -12,7 +12,10 @@ On the held-out scenes (``config.holdout``), for the unseen classes of the split
   classes that have GT.
 * :func:`paired_refinement` — the like-for-like check of the local stream: every local row next
   to the GBS box it rectified, both scored against the same GT box (the nearest GT of the class
-  within 2 m of the GBS centre): mean errors before / after and the share of boxes improved.
+  within 2 m of the GBS centre): mean errors before / after and the share of boxes improved,
+  overall and per class (yaw with the devkit's semantics: cones have none, barriers period pi).
+* :func:`all_class_rectification` — the same pairing for every class, seen ones included, from a
+  forward pass of the frozen teacher over the held-out frames, with per-class heading-flip counts.
 """
 
 from __future__ import annotations
@@ -25,14 +28,15 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from labelfactory.classes import Split
-from labelfactory.data.rows import gt_table
+from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS, Split
+from labelfactory.data.rows import frame_from_row, gt_table
 from labelfactory.errors import StageError
 from labelfactory.eval.config import CVPR_2019_CLASS_RANGE
 from labelfactory.eval.nuscenes import angle_diff
 from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.report import proposal_report
 from labelfactory.report.model import ProposalReport
+from labelfactory.schemas import LABELS
 from labelfactory.store.shards import read_stage
 
 #: Pool sources in report order.
@@ -72,15 +76,18 @@ def _boxes(tbl: pa.Table) -> np.ndarray:
     return np.stack([tbl.column(c).to_numpy(zero_copy_only=False) for c in BOX_COLUMNS], axis=1).astype(np.float64)
 
 
-def box_errors(pred: np.ndarray, gt: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-pair errors of ``pred`` vs ``gt`` (both (N, 7)): BEV centre distance (m), nuScenes scale
-    error ``1 - IoU`` of the centred, aligned boxes, and yaw error (rad, modulo 2 pi)."""
+def box_errors(pred: np.ndarray, gt: np.ndarray, classes: list[str]) -> dict[str, np.ndarray]:
+    """Per-pair errors of ``pred`` vs ``gt`` (both (N, 7)) of ``classes`` (N,), with the devkit's
+    semantics: BEV centre distance (m), scale error ``1 - IoU`` of the centred, aligned boxes, and
+    yaw error (rad; period pi for :data:`HALF_TURN_SYMMETRIC`, NaN for :data:`HEADINGLESS`)."""
     inter = np.prod(np.minimum(pred[:, 3:6], gt[:, 3:6]), axis=1)
     union = np.prod(pred[:, 3:6], axis=1) + np.prod(gt[:, 3:6], axis=1) - inter
+    yaw = np.array([np.nan if c in HEADINGLESS else abs(angle_diff(p, g, np.pi if c in HALF_TURN_SYMMETRIC else 2 * np.pi))
+                    for p, g, c in zip(pred[:, 6], gt[:, 6], classes)], dtype=np.float64)
     return {
         "center": np.hypot(pred[:, 0] - gt[:, 0], pred[:, 1] - gt[:, 1]),
         "scale": 1.0 - inter / union,
-        "yaw": np.abs(angle_diff(pred[:, 6], gt[:, 6], 2 * np.pi)),
+        "yaw": yaw,
     }
 
 
@@ -90,7 +97,7 @@ def paired_refinement(gbs: pa.Table, local: pa.Table, gt: pa.Table, frames: list
     g = gt.filter(pc.is_in(gt["frame_id"], pa.array(frames))).to_pandas() if gt.num_rows else None
     by_id = {pid: i for i, pid in enumerate(gbs.column("proposal_id").to_pylist())}
     gbs_boxes, local_boxes = _boxes(gbs), _boxes(local)
-    pairs_before, pairs_after, pairs_gt = [], [], []
+    pairs_before, pairs_after, pairs_gt, pairs_cls = [], [], [], []
     for k, (fid, cls, parents) in enumerate(zip(local.column("frame_id").to_pylist(), local.column("class_name").to_pylist(),
                                                 local.column("parents").to_pylist())):
         if fid not in wanted or not parents or parents[0] not in by_id or g is None:
@@ -106,16 +113,74 @@ def paired_refinement(gbs: pa.Table, local: pa.Table, gt: pa.Table, frames: list
         pairs_before.append(before)
         pairs_after.append(local_boxes[k])
         pairs_gt.append(cand[list(BOX_COLUMNS)].to_numpy(dtype=np.float64)[j])
+        pairs_cls.append(cls)
     n = len(pairs_gt)
     if n == 0:
         return {"pairs": 0}
-    e0 = box_errors(np.asarray(pairs_before), np.asarray(pairs_gt))
-    e1 = box_errors(np.asarray(pairs_after), np.asarray(pairs_gt))
+    e0 = box_errors(np.asarray(pairs_before), np.asarray(pairs_gt), pairs_cls)
+    e1 = box_errors(np.asarray(pairs_after), np.asarray(pairs_gt), pairs_cls)
     out: dict = {"pairs": n}
     for key in ("center", "scale", "yaw"):
-        out[key] = {"gbs": float(e0[key].mean()), "local": float(e1[key].mean()),
-                    "improved": float((e1[key] < e0[key]).mean())}
+        ok = np.isfinite(e0[key])
+        out[key] = {"gbs": float(e0[key][ok].mean()), "local": float(e1[key][ok].mean()),
+                    "improved": float((e1[key][ok] < e0[key][ok]).mean()), "pairs": int(ok.sum())}
+    flips = heading_flips(np.asarray(pairs_before), np.asarray(pairs_after), np.asarray(pairs_gt), pairs_cls)
+    out["per_class"] = {
+        c: {key: {"gbs": float(np.nanmean(e0[key][m])) if np.isfinite(e0[key][m]).any() else None,
+                  "local": float(np.nanmean(e1[key][m])) if np.isfinite(e1[key][m]).any() else None}
+            for key in ("center", "scale", "yaw")} | {"pairs": int(m.sum()), "flips": flips.get(c)}
+        for c in sorted(set(pairs_cls)) for m in [np.asarray(pairs_cls) == c]
+    }
     return out
+
+
+def heading_flips(before: np.ndarray, after: np.ndarray, gt: np.ndarray, classes: list[str]) -> dict[str, dict]:
+    """Per class with a full-turn heading: how many GBS headings were reversed (more than a quarter
+    turn from the GT's), how many of those the refinement turned back, and how many correct ones
+    it turned the wrong way. Boxes (N, 7); ``classes`` (N,)."""
+    cls = np.asarray(classes, dtype=object)
+    need = np.abs(angle_diff(gt[:, 6], before[:, 6], 2 * np.pi)) > np.pi / 2 if len(cls) else np.zeros(0, bool)
+    turned = np.abs(angle_diff(after[:, 6], before[:, 6], 2 * np.pi)) > np.pi / 2 if len(cls) else np.zeros(0, bool)
+    return {c: {"reversed": int((need & m).sum()), "turned_back": int((need & turned & m).sum()),
+                "turned_wrong": int((~need & turned & m).sum())}
+            for c in sorted(set(classes)) if c not in HEADINGLESS and c not in HALF_TURN_SYMMETRIC
+            for m in [cls == c]}
+
+
+def all_class_rectification(run_dir: Path, frames_tbl: pa.Table, gbs: pa.Table, frames: list[str]) -> dict:
+    """:func:`paired_refinement` over every class of :func:`rectify_all_classes`: seen classes show
+    what the local stream learned, unseen ones what of it transfers."""
+    local = rectify_all_classes(run_dir, frames_tbl, gbs, frames)
+    return paired_refinement(gbs, local, gt_table(frames_tbl), frames) if local.num_rows else {"pairs": 0}
+
+
+def rectify_all_classes(run_dir: Path, frames_tbl: pa.Table, gbs: pa.Table, frames: list[str]) -> pa.Table:
+    """The frozen teacher's local rectification of *every* GBS box of ``frames`` (``labels`` rows,
+    source ``local``), seen classes included — ``refine`` writes unseen-class rows only. One
+    forward pass per frame with refine's query set, so unseen rows equal refine's."""
+    import torch
+
+    from labelfactory.learning import BoxSet, load_artifact
+    from labelfactory.models import InputSpec, collate, make_local_queries, make_sample
+    from labelfactory.stages.refine import RefineConfig, local_rows
+
+    teacher = load_artifact({"teacher": run_dir / "teacher" / "artifact"}, "teacher", "teacher")
+    spec = InputSpec.for_teacher(teacher.cfg)
+    wanted = pa.array(frames)
+    rows = frames_tbl.filter(pc.is_in(frames_tbl["frame_id"], wanted)).to_pylist()
+    gbs = gbs.filter(pc.is_in(gbs["frame_id"], wanted))
+    every_class = np.arange(len(CLASSES), dtype=np.int64)
+    parts = []
+    for row in rows:
+        t = gbs.filter(pc.equal(gbs["frame_id"], row["frame_id"]))
+        if t.num_rows == 0:
+            continue
+        proposals = BoxSet.from_table(t, source="gbs")
+        queries = make_local_queries(proposals.boxes, list(proposals.classes), where=f"frame {row['frame_id']}")
+        with torch.no_grad():
+            pred = teacher.predict(collate([make_sample(frame_from_row(row), spec, local=queries)]))[0]
+        parts.append(local_rows(row["frame_id"], proposals, pred.refined, every_class, RefineConfig()))
+    return pa.concat_tables(parts) if parts else LABELS.empty_table()
 
 
 def _row(name: str, report: ProposalReport) -> dict:
@@ -132,7 +197,7 @@ def _fmt(v) -> str:
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}" if isinstance(v, float) else str(v)
 
 
-def _markdown(rows: list[dict], paired: dict, split: Split, frames: int, run_dir: Path) -> str:
+def _markdown(rows: list[dict], paired: dict, all_classes: dict, split: Split, frames: int, run_dir: Path) -> str:
     cols = ["source", "boxes", "AP", "AP@0.5m", "AP@1m", "AP@2m", "AP@4m", "AP@IoU0.25", "recall@2m", "precision@2m",
             "center_err", "scale_err", "yaw_err"]
     lines = [f"# Unseen-class label pool: {run_dir}", "",
@@ -147,10 +212,31 @@ def _markdown(rows: list[dict], paired: dict, split: Split, frames: int, run_dir
               for r in rows]
     if paired.get("pairs"):
         lines += ["", f"Local refinement, paired ({paired['pairs']} GBS boxes within {PAIR_RADIUS:g} m of a GT of their class):",
-                  "", "| error | GBS | local | improved |", "|---|---:|---:|---:|"]
-        lines += [f"| {k} | {paired[k]['gbs']:.3f} | {paired[k]['local']:.3f} | {paired[k]['improved']:.0%} |"
+                  "", "| error | pairs | GBS | local | improved |", "|---|---:|---:|---:|---:|"]
+        lines += [f"| {k} | {paired[k]['pairs']} | {paired[k]['gbs']:.3f} | {paired[k]['local']:.3f} | {paired[k]['improved']:.0%} |"
                   for k in ("center", "scale", "yaw")]
+        lines += ["", "Per class, GBS -> local (yaw: period pi for barriers, none for cones, as in the devkit):", "",
+                  "| class | pairs | center | scale | yaw |", "|---|---:|---:|---:|---:|"]
+        lines += _class_rows(paired["per_class"], split, with_group=False)
+    if all_classes.get("pairs"):
+        lines += ["", "The teacher's rectification of every class on the held-out frames (seen: what the local stream "
+                  "learned; unseen: what of it transfers). Headings: reversed GBS headings / turned back / correct ones "
+                  "turned the wrong way:", "",
+                  "| class | group | pairs | center | scale | yaw | headings |", "|---|---|---:|---:|---:|---:|---:|"]
+        lines += _class_rows(all_classes["per_class"], split, with_group=True)
     return "\n".join(lines) + "\n"
+
+
+def _class_rows(per_class: dict, split: Split, with_group: bool) -> list[str]:
+    out = []
+    for c, v in per_class.items():
+        cells = [c, *(["seen" if split.is_seen(c) else "unseen"] if with_group else []), str(v["pairs"])]
+        cells += [f"{_fmt(v[k]['gbs'])} -> {_fmt(v[k]['local'])}" for k in ("center", "scale", "yaw")]
+        if with_group:
+            f = v.get("flips")
+            cells.append(f"{f['reversed']} / {f['turned_back']} / {f['turned_wrong']}" if f else "n/a")
+        out.append("| " + " | ".join(cells) + " |")
+    return out
 
 
 def pool_report(config, out_dir: Path | None = None) -> tuple[str, dict]:
@@ -170,9 +256,10 @@ def pool_report(config, out_dir: Path | None = None) -> tuple[str, dict]:
         rep = proposal_report(gt, sources[name], split, frames=frames, class_range=dict(CVPR_2019_CLASS_RANGE))
         rows.append(_row(name, rep))
     paired = paired_refinement(sources["gbs"], sources["local"], gt, frames)
-    md = _markdown(rows, paired, split, len(frames), run_dir)
+    all_classes = all_class_rectification(run_dir, frames_tbl, _read(run_dir, "gbs"), frames)
+    md = _markdown(rows, paired, all_classes, split, len(frames), run_dir)
     result = {"run": str(run_dir), "split": split.name, "unseen": list(split.unseen), "frames": len(frames),
-              "sources": rows, "paired_refinement": paired}
+              "sources": rows, "paired_refinement": paired, "all_class_rectification": all_classes}
     out_dir = Path(out_dir or run_dir / "reports" / "pool")
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "pool.md").write_text(md)

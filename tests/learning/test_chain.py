@@ -5,10 +5,13 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pyarrow.compute as pc
 
 from labelfactory.eval.run import eval_stage
 from labelfactory.experiments import VARIANTS, pool_report, run_ablation, val_frames
+from labelfactory.experiments.pool import rectify_all_classes
+from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.stages import all_stages
 from labelfactory.store.shards import read_stage
 from tests.learning.conftest import VAL_SCENE, link_run
@@ -46,7 +49,18 @@ def test_eval_and_pool_report_on_held_out_frames(chain_run, tmp_path):
     for row in result["sources"]:
         assert row["AP"] is None or 0.0 <= row["AP"] <= 1.0
     assert "| fused |" in md
-
+    assert "all_class_rectification" in result
+    # The all-class pass re-runs the frozen teacher with refine's query set: on unseen classes it
+    # reproduces refine's rectified boxes exactly; it also covers the seen classes.
+    split = cfg.classes.split_obj()
+    every = rectify_all_classes(run_dir, read_stage(run_dir / "ingest"), read_stage(run_dir / "gbs"), frames).to_pandas()
+    refine = read_stage(run_dir / "refine").to_pandas()
+    refine = refine[(refine.source == "local") & refine.frame_id.isin(frames)].sort_values("label_id")
+    seen = every.class_name.map(split.is_seen)
+    assert seen.any() and len(refine) > 0
+    unseen_rows = every[~seen].sort_values("label_id")
+    assert unseen_rows.label_id.tolist() == refine.label_id.tolist()
+    np.testing.assert_allclose(unseen_rows[list(BOX_COLUMNS)].to_numpy(), refine[list(BOX_COLUMNS)].to_numpy(), atol=1e-9)
 
 def test_ablation_shares_upstream_and_trains_each_variant(chain_run, tmp_path):
     cfg, run_dir = chain_run
