@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Mapping
 
-from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC  # noqa: F401 - AOE uses period pi for these
+from labelfactory.classes import CLASSES
 from labelfactory.errors import ConfigError
 
 #: The 8 nuScenes attribute names a box may carry ('' means "no attribute").

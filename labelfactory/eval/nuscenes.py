@@ -24,11 +24,10 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from labelfactory.classes import CLASSES, Split, check_class
+from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, Split, check_class
 from labelfactory.errors import DataError
 from labelfactory.eval.boxes import EvalBoxes
 from labelfactory.eval.config import (
-    HALF_TURN_SYMMETRIC,
     RECALL_POINTS,
     TP_EXCLUSIONS,
     TP_METRICS,

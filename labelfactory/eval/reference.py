@@ -14,8 +14,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from labelfactory.classes import HALF_TURN_SYMMETRIC
 from labelfactory.eval.boxes import EvalBoxes
-from labelfactory.eval.config import HALF_TURN_SYMMETRIC, RECALL_POINTS
+from labelfactory.eval.config import RECALL_POINTS
 from labelfactory.eval.nuscenes import MetricData, angle_diff, cummean
 
 
