@@ -29,19 +29,23 @@ from labelfactory.classes import Split, get_split
 from labelfactory.errors import ConfigError
 
 
+def _overlay_sub_models(model_type: type[BaseModel], defaults: dict[str, Any], value: dict) -> dict:
+    """``value`` with each partial table of a sub-model field laid over that field's default in
+    ``defaults`` (recursively); other keys as given."""
+    out = dict(value)
+    for key, v in value.items():
+        field, cur = model_type.model_fields.get(key), defaults.get(key)
+        if field is not None and isinstance(cur, BaseModel) and isinstance(v, dict) and field.annotation is type(cur):
+            out[key] = overlay_defaults(cur, v)
+    return out
+
+
 def overlay_defaults(default: BaseModel, value: dict) -> dict:
     """``value`` (a partial dict) laid over the fields of ``default``, recursing into sub-models:
     ``{"hpd": {"enabled": False}}`` over a student model changes that one flag and keeps every
     other field of ``default`` (not of the model class)."""
-    out: dict[str, Any] = {name: getattr(default, name) for name in type(default).model_fields}
-    for key, v in value.items():
-        cur = out.get(key)
-        field = type(default).model_fields.get(key)
-        if isinstance(cur, BaseModel) and isinstance(v, dict) and field is not None and field.annotation is type(cur):
-            out[key] = overlay_defaults(cur, v)
-        else:
-            out[key] = v
-    return out
+    fields = {name: getattr(default, name) for name in type(default).model_fields}
+    return fields | _overlay_sub_models(type(default), fields, value)
 
 
 class Section(BaseModel):
@@ -57,12 +61,7 @@ class Section(BaseModel):
     def _overlay_sub_model_defaults(cls, data: Any) -> Any:
         if not isinstance(data, dict):
             return data
-        out = dict(data)
-        for name, field in cls.model_fields.items():
-            default, value = field.default, out.get(name)
-            if isinstance(default, BaseModel) and isinstance(value, dict) and field.annotation is type(default):
-                out[name] = overlay_defaults(default, value)
-        return out
+        return _overlay_sub_models(cls, {name: f.default for name, f in cls.model_fields.items()}, data)
 
 
 class RunSection(Section):
