@@ -72,14 +72,19 @@ def global_rows(frame_id: str, detections, unseen: np.ndarray, cfg: RefineConfig
                         [[] for _ in keep])
 
 
+def teacher_pass(teacher, spec, frame, proposals: BoxSet):
+    """One forward pass of the frozen ``teacher`` on ``frame`` with *all* its GBS ``proposals`` as
+    local queries (the teacher was trained with every proposal of a frame as context): the frame's
+    prediction (``.refined`` row-aligned with ``proposals``, ``.detections``)."""
+    queries = make_local_queries(proposals.boxes, list(proposals.classes), where=f"frame {frame.frame_id}")
+    return teacher.predict(collate([make_sample(frame, spec, local=queries)]))[0]
+
+
 def run_frame(ctx: FrameContext) -> pa.Table:
     cfg: RefineConfig = ctx.cfg
     teacher, spec, unseen = ctx.state
     proposals = BoxSet.from_table(ctx.inputs["gbs"], source="gbs")
-    # All proposals are queries (the teacher was trained with every proposal of a frame as context);
-    # only the unseen-class ones are written.
-    queries = make_local_queries(proposals.boxes, list(proposals.classes), where=f"frame {ctx.frame_id}")
-    pred = teacher.predict(collate([make_sample(ctx.frame, spec, local=queries)]))[0]
+    pred = teacher_pass(teacher, spec, ctx.frame, proposals)  # only the unseen-class rows are written
     parts = [global_rows(ctx.frame_id, pred.detections, unseen, cfg)]
     is_unseen = np.isin(proposals.classes, [CLASSES[i] for i in unseen])
     if is_unseen.any():

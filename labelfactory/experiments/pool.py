@@ -158,11 +158,9 @@ def rectify_all_classes(run_dir: Path, frames_tbl: pa.Table, gbs: pa.Table, fram
     """The frozen teacher's local rectification of *every* GBS box of ``frames`` (``labels`` rows,
     source ``local``), seen classes included — ``refine`` writes unseen-class rows only. One
     forward pass per frame with refine's query set, so unseen rows equal refine's."""
-    import torch
-
     from labelfactory.learning import BoxSet, load_artifact
-    from labelfactory.models import InputSpec, collate, make_local_queries, make_sample
-    from labelfactory.stages.refine import RefineConfig, local_rows
+    from labelfactory.models import InputSpec
+    from labelfactory.stages.refine import RefineConfig, local_rows, teacher_pass
 
     teacher = load_artifact({"teacher": run_dir / "teacher" / "artifact"}, "teacher", "teacher")
     spec = InputSpec.for_teacher(teacher.cfg)
@@ -176,9 +174,7 @@ def rectify_all_classes(run_dir: Path, frames_tbl: pa.Table, gbs: pa.Table, fram
         if t.num_rows == 0:
             continue
         proposals = BoxSet.from_table(t, source="gbs")
-        queries = make_local_queries(proposals.boxes, list(proposals.classes), where=f"frame {row['frame_id']}")
-        with torch.no_grad():
-            pred = teacher.predict(collate([make_sample(frame_from_row(row), spec, local=queries)]))[0]
+        pred = teacher_pass(teacher, spec, frame_from_row(row), proposals)
         parts.append(local_rows(row["frame_id"], proposals, pred.refined, every_class, RefineConfig()))
     return pa.concat_tables(parts) if parts else LABELS.empty_table()
 
