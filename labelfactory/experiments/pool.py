@@ -139,8 +139,8 @@ def heading_flips(before: np.ndarray, after: np.ndarray, gt: np.ndarray, classes
     turn from the GT's), how many of those the refinement turned back, and how many correct ones
     it turned the wrong way. Boxes (N, 7); ``classes`` (N,)."""
     cls = np.asarray(classes, dtype=object)
-    need = np.abs(angle_diff(gt[:, 6], before[:, 6], 2 * np.pi)) > np.pi / 2 if len(cls) else np.zeros(0, bool)
-    turned = np.abs(angle_diff(after[:, 6], before[:, 6], 2 * np.pi)) > np.pi / 2 if len(cls) else np.zeros(0, bool)
+    need = np.abs(angle_diff(gt[:, 6], before[:, 6], 2 * np.pi)) > np.pi / 2
+    turned = np.abs(angle_diff(after[:, 6], before[:, 6], 2 * np.pi)) > np.pi / 2
     return {c: {"reversed": int((need & m).sum()), "turned_back": int((need & turned & m).sum()),
                 "turned_wrong": int((~need & turned & m).sum())}
             for c in sorted(set(classes)) if c not in HEADINGLESS and c not in HALF_TURN_SYMMETRIC

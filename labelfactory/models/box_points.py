@@ -44,7 +44,9 @@ def window_half_extents(boxes: torch.Tensor, scale: float, margin: float) -> tor
 
 
 def to_box_frame(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
-    """Coordinates (M, P, 3) metres of ``points`` (P, >=3) in the frame of each of ``boxes`` (M, 7)."""
+    """Coordinates (M, P, 3) metres of ``points`` (P, >=3) in the frame of each of ``boxes`` (M, 7):
+    the torch twin of :func:`labelfactory.geometry.boxes.points_to_box_local` (the model runs it on
+    batched tensors; a test pins that both agree)."""
     d = points[None, :, :3] - boxes[:, None, :3]
     c, s = torch.cos(boxes[:, 6])[:, None], torch.sin(boxes[:, 6])[:, None]
     return torch.stack([d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c, d[..., 2]], dim=-1)

@@ -6,8 +6,9 @@ import numpy as np
 import torch
 
 from labelfactory.models.box_points import (
-    POINT_FEATURES, BoxPointEncoder, gather_box_points, point_priority, window_half_extents,
+    POINT_FEATURES, BoxPointEncoder, gather_box_points, point_priority, to_box_frame, window_half_extents,
 )
+from labelfactory.geometry.boxes import points_to_box_local
 
 
 def _brute_force(points: np.ndarray, box: np.ndarray, scale: float, margin: float) -> set[tuple]:
@@ -29,6 +30,12 @@ def _scene(seed: int, n: int = 400):
     points = np.c_[rng.uniform(-10, 10, (n, 2)), rng.uniform(-2, 2, n), rng.uniform(0, 1, n)]
     boxes = np.c_[rng.uniform(-6, 6, (5, 2)), rng.uniform(-1, 1, 5), rng.uniform(0.3, 6, (5, 3)), rng.uniform(-np.pi, np.pi, 5)]
     return points, boxes
+
+
+def test_box_frame_is_the_geometry_modules_convention():
+    points, boxes = _scene(3)
+    np.testing.assert_allclose(to_box_frame(torch.from_numpy(points), torch.from_numpy(boxes)).numpy(),
+                               points_to_box_local(points, boxes), atol=1e-12)
 
 
 def test_gathered_points_match_brute_force():
