@@ -77,6 +77,14 @@ def deterministic() -> Iterator[None]:
         det.fill_uninitialized_memory = fill_before
 
 
+def clip_groups(model) -> list[list[torch.nn.Parameter]]:
+    """Parameter groups whose gradient norms are clipped separately: the model's
+    ``grad_clip_groups()`` when it has one (auxiliary heads that must not scale the main model's
+    steps), else all parameters together."""
+    groups = getattr(model, "grad_clip_groups", None)
+    return groups() if groups is not None else [list(model.parameters())]
+
+
 @contextmanager
 def _progress_bar(enabled: bool, total: int, done: int, name: str):
     if not enabled:
@@ -135,7 +143,8 @@ def train(
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                for params in clip_groups(model):
+                    torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             optimizer.step()
             parts = {"loss": float(loss.detach()), **parts}
             result.history.append(parts)
