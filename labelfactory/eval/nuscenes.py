@@ -24,7 +24,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, Split, check_class
+from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS, Split, check_class
 from labelfactory.errors import DataError
 from labelfactory.eval.boxes import EvalBoxes
 from labelfactory.eval.config import (
@@ -179,6 +179,21 @@ def angle_diff(x: np.ndarray, y: np.ndarray, period: float) -> np.ndarray:
     """Signed smallest difference ``x - y`` (rad) modulo ``period``, in ``(-pi, pi]`` (devkit ``angle_diff``)."""
     diff = (np.asarray(x, dtype=np.float64) - y + period / 2) % period - period / 2
     return np.where(diff > np.pi, diff - 2 * np.pi, diff)
+
+
+def box_errors(pred: np.ndarray, gt: np.ndarray, classes: list[str]) -> dict[str, np.ndarray]:
+    """Per-pair errors of ``pred`` vs ``gt`` (both (N, 7)) of ``classes`` (N,), with the devkit's
+    semantics: BEV centre distance (m), scale error ``1 - IoU`` of the centred, aligned boxes, and
+    yaw error (rad; period pi for :data:`HALF_TURN_SYMMETRIC`, NaN for :data:`HEADINGLESS`)."""
+    inter = np.prod(np.minimum(pred[:, 3:6], gt[:, 3:6]), axis=1)
+    union = np.prod(pred[:, 3:6], axis=1) + np.prod(gt[:, 3:6], axis=1) - inter
+    yaw = np.array([np.nan if c in HEADINGLESS else abs(angle_diff(p, g, np.pi if c in HALF_TURN_SYMMETRIC else 2 * np.pi))
+                    for p, g, c in zip(pred[:, 6], gt[:, 6], classes)], dtype=np.float64)
+    return {
+        "center": np.hypot(pred[:, 0] - gt[:, 0], pred[:, 1] - gt[:, 1]),
+        "scale": 1.0 - inter / union,
+        "yaw": yaw,
+    }
 
 
 def cummean(x: np.ndarray) -> np.ndarray:

@@ -32,7 +32,7 @@ from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS, Spli
 from labelfactory.data.rows import frame_from_row, gt_table
 from labelfactory.errors import StageError
 from labelfactory.eval.config import CVPR_2019_CLASS_RANGE
-from labelfactory.eval.nuscenes import angle_diff
+from labelfactory.eval.nuscenes import angle_diff, box_errors
 from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.report import proposal_report
 from labelfactory.report.model import ProposalReport
@@ -74,21 +74,6 @@ def pool_sources(run_dir: Path, split: Split) -> dict[str, pa.Table]:
 
 def _boxes(tbl: pa.Table) -> np.ndarray:
     return np.stack([tbl.column(c).to_numpy(zero_copy_only=False) for c in BOX_COLUMNS], axis=1).astype(np.float64)
-
-
-def box_errors(pred: np.ndarray, gt: np.ndarray, classes: list[str]) -> dict[str, np.ndarray]:
-    """Per-pair errors of ``pred`` vs ``gt`` (both (N, 7)) of ``classes`` (N,), with the devkit's
-    semantics: BEV centre distance (m), scale error ``1 - IoU`` of the centred, aligned boxes, and
-    yaw error (rad; period pi for :data:`HALF_TURN_SYMMETRIC`, NaN for :data:`HEADINGLESS`)."""
-    inter = np.prod(np.minimum(pred[:, 3:6], gt[:, 3:6]), axis=1)
-    union = np.prod(pred[:, 3:6], axis=1) + np.prod(gt[:, 3:6], axis=1) - inter
-    yaw = np.array([np.nan if c in HEADINGLESS else abs(angle_diff(p, g, np.pi if c in HALF_TURN_SYMMETRIC else 2 * np.pi))
-                    for p, g, c in zip(pred[:, 6], gt[:, 6], classes)], dtype=np.float64)
-    return {
-        "center": np.hypot(pred[:, 0] - gt[:, 0], pred[:, 1] - gt[:, 1]),
-        "scale": 1.0 - inter / union,
-        "yaw": yaw,
-    }
 
 
 def paired_refinement(gbs: pa.Table, local: pa.Table, gt: pa.Table, frames: list[str]) -> dict:
@@ -193,7 +178,8 @@ def _fmt(v) -> str:
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}" if isinstance(v, float) else str(v)
 
 
-def _markdown(rows: list[dict], paired: dict, all_classes: dict, split: Split, frames: int, run_dir: Path) -> str:
+def _markdown(rows: list[dict], paired: dict, all_classes: dict, transfer: dict | None, split: Split, frames: int,
+              run_dir: Path) -> str:
     cols = ["source", "boxes", "AP", "AP@0.5m", "AP@1m", "AP@2m", "AP@4m", "AP@IoU0.25", "recall@2m", "precision@2m",
             "center_err", "scale_err", "yaw_err"]
     lines = [f"# Unseen-class label pool: {run_dir}", "",
@@ -220,7 +206,22 @@ def _markdown(rows: list[dict], paired: dict, all_classes: dict, split: Split, f
                   "turned the wrong way:", "",
                   "| class | group | pairs | center | scale | yaw | headings |", "|---|---|---:|---:|---:|---:|---:|"]
         lines += _class_rows(all_classes["per_class"], split, with_group=True)
+    if transfer:
+        lines += _transfer_lines(transfer)
     return "\n".join(lines) + "\n"
+
+
+def _transfer_lines(t: dict) -> list[str]:
+    """The teacher's leave-one-seen-class-out transfer calibration (``model.json``'s ``transfer``)."""
+    flip = "never" if t["flip_threshold"] >= 1.0 else f"P(flip) > {t['flip_threshold']:g}"
+    lines = ["", f"Transfer calibration (leave one seen class out; training frames): unseen classes get centre x "
+             f"{t['center']:g}, size x {t['size']:g}, yaw residual x {t['yaw']:g}, flip {flip}. Each held-out seen class "
+             "predicted by the probe that never saw it, GBS -> full correction -> calibrated:", "",
+             "| held-out class | pairs | center | scale | yaw |", "|---|---:|---:|---:|---:|"]
+    for c, v in t.get("per_class", {}).items():
+        cells = [" -> ".join(_fmt(v[k][s]) for s in ("gbs", "full", "calibrated")) for k in ("center", "scale", "yaw")]
+        lines.append(f"| {c} | {v['pairs']} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _class_rows(per_class: dict, split: Split, with_group: bool) -> list[str]:
@@ -253,9 +254,12 @@ def pool_report(config, out_dir: Path | None = None) -> tuple[str, dict]:
         rows.append(_row(name, rep))
     paired = paired_refinement(sources["gbs"], sources["local"], gt, frames)
     all_classes = all_class_rectification(run_dir, frames_tbl, _read(run_dir, "gbs"), frames)
-    md = _markdown(rows, paired, all_classes, split, len(frames), run_dir)
+    info = run_dir / "teacher" / "artifact" / "model.json"
+    transfer = json.loads(info.read_text()).get("transfer") if info.exists() else None
+    md = _markdown(rows, paired, all_classes, transfer, split, len(frames), run_dir)
     result = {"run": str(run_dir), "split": split.name, "unseen": list(split.unseen), "frames": len(frames),
-              "sources": rows, "paired_refinement": paired, "all_class_rectification": all_classes}
+              "sources": rows, "paired_refinement": paired, "all_class_rectification": all_classes,
+              "transfer_calibration": transfer}
     out_dir = Path(out_dir or run_dir / "reports" / "pool")
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "pool.md").write_text(md)

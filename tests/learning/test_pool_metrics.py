@@ -6,7 +6,8 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from labelfactory.experiments.pool import box_errors, heading_flips, paired_refinement
+from labelfactory.eval.nuscenes import box_errors
+from labelfactory.experiments.pool import heading_flips, paired_refinement
 from labelfactory.geometry.boxes import BOX_COLUMNS
 
 
