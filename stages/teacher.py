@@ -11,6 +11,10 @@ Training frames are the scenes ``holdout`` does not reserve for validation. Per 
   :mod:`labelfactory.models.teacher`); plus ``local_jitter.copies`` randomly jittered copies of
   every seen GT box (:class:`LocalJitter`).
 
+After training, the transfer probes' out-of-fold predictions on the training frames calibrate
+what of the local correction unseen classes get (:mod:`labelfactory.models.transfer`; recorded in
+``model.json`` under ``transfer``).
+
 Unseen-class GT is never read (``learning.seen_gt``; a test pins it). ``model.unseen_classes``
 is set from ``classes`` (whatever the section says). Samples are decoded per step from the
 frame files; training checkpoints live in the fit work directory, so a killed run resumes
@@ -25,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import Field
+from rich.console import Console
+from rich.progress import track
 
 from labelfactory.config import Section, canonical_hash
 from labelfactory.data.frame import Frame
@@ -35,9 +41,10 @@ from labelfactory.learning import (
     tables_by_frame, training_schedule,
 )
 from labelfactory.models import (
-    InputSpec, LocalQueries, TeacherConfig, TrainConfig, build_model, make_local_queries, make_sample, train,
+    InputSpec, LocalQueries, TeacherConfig, TrainConfig, build_model, collate, make_local_queries, make_sample, train,
 )
 from labelfactory.models.grid import BEVGrid
+from labelfactory.models.transfer import OutOfFold, TransferCalibration, calibrate
 from labelfactory.runtime.stage import FitContext, Stage
 
 #: The 2-core budget model: 64 x 64 BEV of 1.6 m over +-51.2 m, 192 x 96 images, camera BEV +
@@ -182,6 +189,9 @@ def fit(ctx: FitContext) -> None:
     model = build_model(mcfg, seed=cfg.seed)
     log = HistoryLog(ctx.work_dir)
     train(model, batches, schedule, work_dir=ctx.work_dir, progress=sys.stderr.isatty(), on_step=log)
+    calibration = transfer_calibration(model, items, lambda it: make_sample(it.frame, spec, local=it.local),
+                                       cfg.frames_per_batch)
+    model.set_transfer(calibration)
     save_artifact(ctx.out_dir, model, {
         "seen_classes": list(split.seen), "unseen_classes": list(split.unseen),
         "stage_config_hash": canonical_hash(cfg.model_dump(mode="json")),
@@ -189,12 +199,26 @@ def fit(ctx: FitContext) -> None:
         "local_queries": int(sum(len(it.local) for it in items)),
         "local_matched": int(sum(int(it.local.matched.sum()) for it in items)),
         "steps": schedule.steps, "history": history_summary(log.read(), cfg.train.log_every),
+        "transfer": calibration.to_json(),
     })
+
+
+def transfer_calibration(model, items: list[TeacherItem], build, frames_per_batch: int) -> TransferCalibration:
+    """Calibrate what of the local correction unseen classes get from the trained transfer probes'
+    out-of-fold predictions on every training frame (:mod:`labelfactory.models.transfer`); the full
+    correction when the model has no probes."""
+    if model.transfer_probes is None:
+        return TransferCalibration()
+    parts = []
+    starts = range(0, len(items), frames_per_batch)
+    for start in track(starts, "teacher: transfer calibration", disable=not sys.stderr.isatty(), console=Console(stderr=True)):
+        parts.append(model.out_of_fold(collate([build(it) for it in items[start:start + frames_per_batch]])))
+    return calibrate(OutOfFold.concat(parts), model.cfg.max_log_scale)
 
 
 STAGE = Stage(
     name="teacher",
-    version="2",
+    version="3",
     kind="fit",
     config_type=TeacherStageConfig,
     inputs=("ingest", "gbs", "match"),

@@ -81,6 +81,9 @@ class TeacherConfig(_Model):
     # transfers to unseen classes on synthetic novel4 (README, "The label pool"); "points" is the
     # default because it also learns the seen classes' headings best (trailer yaw 3.08 -> 0.52 rad).
     local_geometry: Literal["decoder", "points"] = "points"
+    # Leave-one-seen-class-out transfer probes (labelfactory.models.transfer; need local_points > 0):
+    # unseen classes get their validated correction. Off: the local stream's own, all of it.
+    transfer_probes: bool = True
     # Inference.
     score_threshold: float = 0.05
     max_log_scale: float = 2.0  # local corrections scale sizes by at most exp(±this)
@@ -95,6 +98,9 @@ class TeacherConfig(_Model):
     def _check(self) -> "TeacherConfig":
         if self.local_geometry == "points" and self.local_points == 0:
             raise ValueError("local_geometry='points' needs local_points > 0")
+        if self.transfer_probes and self.local_points == 0:
+            raise ValueError("transfer_probes needs local_points > 0 (the probes read the box's LiDAR points); "
+                             "set transfer_probes = false")
         if self.local_points < 0 or self.local_window_scale < 1 or self.local_window_margin < 0:
             raise ValueError("local_points must be >= 0, local_window_scale >= 1 and local_window_margin >= 0, got "
                              f"{self.local_points}, {self.local_window_scale}, {self.local_window_margin}")

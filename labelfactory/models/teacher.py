@@ -27,6 +27,12 @@ binary "the heading points the other way" logit — because GBS headings are mos
 exactly reversed (a front/back coin flip), which a sin/cos regression averages into nonsense.
 Flip and residual-yaw losses are masked for classes whose heading is undefined
 (:data:`~labelfactory.classes.HEADINGLESS`) or half-turn symmetric (no flip).
+
+*Transfer probes* (:mod:`labelfactory.models.transfer`, ``transfer_probes``): one small point-only
+correction network per seen class, trained on every other seen class, predicts that class out of
+fold; unseen classes are corrected by the probes' ensemble, shrunk per component as far as the
+out-of-fold errors validate it (:attr:`BEVTeacher.transfer_calibration`, calibrated by the teacher
+stage, saved with the weights). Seen classes get the local stream's own correction.
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ from labelfactory.models.lifting import lift_heights, lift_to_bev
 from labelfactory.models.losses import masked_l1, masked_smooth_l1, sigmoid_focal_loss
 from labelfactory.models.posenc import sinusoidal_2d
 from labelfactory.models.rasterize import box_cells, box_max_pool
+from labelfactory.models.transfer import OutOfFold, TransferCalibration, TransferProbes, ensemble, scale_correction
 
 #: Global box code: centre offset in cells from the query's cell centre, z (m), log sizes, yaw sin/cos.
 GLOBAL_CODE: tuple[str, ...] = ("off_x", "off_y", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw")
@@ -97,6 +104,21 @@ def apply_correction(boxes: np.ndarray, correction: np.ndarray, flip: np.ndarray
     return out
 
 
+def long_side_first(boxes: np.ndarray, swap: np.ndarray, inverse: bool = False) -> np.ndarray:
+    """Boxes (M, 7) with length and width exchanged and the yaw turned a quarter turn where ``swap``
+    (M,) bool — the same footprint, described along its long side — or back (``inverse``).
+
+    The local stream sees every box of a class without a full-turn heading (barriers: period pi;
+    cones: none) this way round: a barrier's long side is its *width* by the nuScenes convention,
+    and a correction learned on cars, whose long side is their length, would otherwise turn unseen
+    barriers by up to a quarter turn. Classes with a heading keep their length along it."""
+    out = np.array(boxes, dtype=np.float64, copy=True)
+    swap = np.asarray(swap, dtype=bool)
+    out[swap, 3], out[swap, 4] = boxes[swap, 4], boxes[swap, 3]
+    out[swap, 6] = normalize_yaw(out[swap, 6] + (-np.pi / 2 if inverse else np.pi / 2))
+    return out
+
+
 def heading_masks() -> tuple[torch.Tensor, torch.Tensor]:
     """Per class (C,) bool: whether the yaw is defined at all, and whether its half turn (flip) is."""
     yaw = torch.tensor([c not in HEADINGLESS for c in CLASSES])
@@ -123,7 +145,9 @@ class GlobalOutput:
 class LocalOutput:
     """Local-stream output over all frames' proposals concatenated (M rows): ``logits`` (M, C),
     ``correction`` (M, 8) in :data:`LOCAL_CODE`, ``flip_logit`` (M,), ``batch_index`` (M,),
-    ``has_cells`` (M,) bool, ``boxes`` (M, 7) inputs."""
+    ``has_cells`` (M,) bool, ``boxes`` (M, 7) inputs as the stream sees them and ``swapped`` (M,)
+    bool where that is :func:`long_side_first` of the query box; with transfer probes, their ``probe_correction``
+    (K, M, 8) and ``probe_flip_logit`` (K, M)."""
 
     logits: torch.Tensor
     correction: torch.Tensor
@@ -131,6 +155,9 @@ class LocalOutput:
     batch_index: torch.Tensor
     has_cells: torch.Tensor
     boxes: torch.Tensor
+    swapped: np.ndarray
+    probe_correction: torch.Tensor | None = None
+    probe_flip_logit: torch.Tensor | None = None
 
 
 @dataclass
@@ -185,9 +212,15 @@ class BEVTeacher(nn.Module):
         unseen = torch.zeros(C, dtype=torch.bool)
         unseen[[CLASS_INDEX[c] for c in cfg.unseen_classes]] = True
         self.register_buffer("unseen_mask", unseen, persistent=False)
+        seen = tuple(i for i, c in enumerate(CLASSES) if c not in cfg.unseen_classes)
+        self.transfer_probes = TransferProbes(ch, seen) if cfg.transfer_probes and len(seen) > 1 else None
+        # How much of the probes' correction unseen classes get (center, size, yaw shrinkage, flip
+        # threshold): all of it until :meth:`set_transfer` stores a calibration (saved with the weights).
+        self.register_buffer("transfer", TransferCalibration().as_tensor())
         yaw_defined, flip_defined = heading_masks()
         self.register_buffer("yaw_defined", yaw_defined, persistent=False)
         self.register_buffer("flip_defined", flip_defined, persistent=False)
+        self.register_buffer("footprint_only", ~flip_defined, persistent=False)  # long side first (long_side_first)
         # Encodings of the pooled memory cells, at their centres in full-grid cell coordinates.
         H, W = cfg.grid.shape
         p = cfg.memory_pool
@@ -239,10 +272,15 @@ class BEVTeacher(nn.Module):
         counts = [0 if q is None else len(q) for q in local]
         if sum(counts) == 0:
             return None
-        boxes = torch.from_numpy(np.concatenate([q.boxes for q in local if q is not None and len(q)])).to(bev.dtype)
+        frames = [q for q in local if q is not None and len(q)]
+        labels = np.concatenate([q.labels for q in frames])
+        raw = np.concatenate([q.boxes for q in frames])
+        swapped = self.footprint_only[labels].numpy() & (raw[:, 4] > raw[:, 3])
+        boxes = torch.from_numpy(long_side_first(raw, swapped)).to(bev.dtype)
         batch_index = torch.repeat_interleave(torch.arange(len(local)), torch.tensor(counts))
         pooled, has_cells = box_max_pool(bev, box_cells(boxes, self.grid), batch_index)
         q = pooled + self.geometry_embed(box_geometry(boxes))
+        bp = None
         if self.box_point_encoder is not None:
             if batch.points is None:
                 raise ValueError("teacher.local_points is on but the batch has no points; build samples with "
@@ -268,7 +306,9 @@ class BEVTeacher(nn.Module):
         correction = box_out[:, :8]
         if self.evidence_head is not None:  # centre and size from the point evidence alone
             correction = torch.cat([self.evidence_head(point_feat), box_out[:, 6:8]], dim=1)
-        return LocalOutput(self.cls_head(x), correction, box_out[:, 8], batch_index, has_cells, boxes)
+        probe_corr, probe_flip = self.transfer_probes(bp) if self.transfer_probes is not None else (None, None)
+        return LocalOutput(self.cls_head(x), correction, box_out[:, 8], batch_index, has_cells, boxes, swapped,
+                           probe_corr, probe_flip)
 
     def forward(self, batch: Batch) -> TeacherOutput:
         bev = self.bev_features(batch)
@@ -303,9 +343,12 @@ class BEVTeacher(nn.Module):
         parts = {"heatmap": hm_loss, "global_cls": g_cls, "global_box": g_box}
         total = cfg.heatmap_weight * hm_loss + cfg.cls_weight * g_cls + cfg.box_weight * g_box
         if out.local is not None:
-            l_cls, l_box, l_flip = self._local_loss(out.local, batch)
+            l_cls, l_box, l_flip, p_box, p_flip = self._local_loss(out.local, batch)
             parts.update(local_cls=l_cls, local_box=l_box, local_flip=l_flip)
             total = total + cfg.lambda_rect * (l_cls + l_box + l_flip)
+            if out.local.probe_correction is not None:  # probes: their own parameters only (raw point inputs)
+                parts.update(probe_box=p_box, probe_flip=p_flip)
+                total = total + cfg.lambda_rect * (p_box + p_flip)
         logged = {k: float(v.detach()) for k, v in parts.items()}
         logged["matched"] = float(n_pos)
         return total, logged
@@ -341,8 +384,9 @@ class BEVTeacher(nn.Module):
         box_loss = masked_l1(pred, code_t, torch.ones_like(pred)) / norm
         return cls_loss, box_loss, n_pos
 
-    def _local_loss(self, out: LocalOutput, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Local classification, box (:data:`LOCAL_CODE`) and flip losses, normalised by the matches."""
+    def _local_loss(self, out: LocalOutput, batch: Batch) -> tuple[torch.Tensor, ...]:
+        """Local classification, box (:data:`LOCAL_CODE`) and flip losses, normalised by the matches,
+        and the transfer probes' box and flip losses (each probe: every matched row but its class's)."""
         frames = [q for q in batch.local if q is not None and len(q)]
         matched = torch.from_numpy(np.concatenate([q.matched for q in frames])) & out.has_cells
         t_labels = torch.from_numpy(np.concatenate([q.target_labels for q in frames]))
@@ -358,8 +402,10 @@ class BEVTeacher(nn.Module):
         cls_loss = sigmoid_focal_loss(out.logits, cls_target, use * self.class_weight) / norm
         if rows.numel() == 0:
             zero = out.correction.sum() * 0.0 + out.flip_logit.sum() * 0.0
-            return cls_loss, zero, zero
-        targets = torch.from_numpy(np.concatenate([q.target_boxes for q in frames])).to(out.boxes.dtype)
+            if out.probe_correction is not None:
+                zero = zero + out.probe_correction.sum() * 0.0 + out.probe_flip_logit.sum() * 0.0
+            return cls_loss, zero, zero, zero, zero
+        targets = torch.from_numpy(long_side_first(np.concatenate([q.target_boxes for q in frames]), out.swapped)).to(out.boxes.dtype)
         code_t, flip_t = encode_correction(out.boxes[rows], targets[rows])
         labels = t_labels[rows]
         weight = torch.ones_like(code_t)
@@ -368,7 +414,16 @@ class BEVTeacher(nn.Module):
         flip_w = self.flip_defined[labels].to(code_t.dtype)
         flip_loss = (F.binary_cross_entropy_with_logits(out.flip_logit[rows], flip_t.to(code_t.dtype), reduction="none")
                      * flip_w).sum() / norm
-        return cls_loss, box_loss, flip_loss
+        if out.probe_correction is None:
+            return cls_loss, box_loss, flip_loss, box_loss * 0.0, flip_loss * 0.0
+        held = torch.tensor(self.transfer_probes.held_out)
+        keep = (labels[None, :] != held[:, None]).to(code_t.dtype)  # (K, R): probe j never sees class j
+        p_norm = keep.sum(dim=1).clamp(min=1.0)
+        pc = out.probe_correction[:, rows]
+        p_box = F.smooth_l1_loss(pc, code_t.expand_as(pc), reduction="none", beta=1.0 / 9.0) * weight * keep[..., None]
+        p_flip = F.binary_cross_entropy_with_logits(out.probe_flip_logit[:, rows], flip_t.to(code_t.dtype).expand(len(held), -1),
+                                                    reduction="none") * flip_w * keep
+        return cls_loss, box_loss, flip_loss, (p_box.sum(dim=(1, 2)) / p_norm).sum(), (p_flip.sum(dim=1) / p_norm).sum()
 
     # ------------------------------------------------------------------ inference
 
@@ -391,6 +446,51 @@ class BEVTeacher(nn.Module):
         detections = self._global_detections(out.global_, thr)
         refined = self._refined(out.local, batch)
         return [TeacherPrediction(refined[b], detections[b], proposals[b].detach()) for b in range(len(batch))]
+
+    def grad_clip_groups(self) -> list[list[nn.Parameter]]:
+        """The transfer probes are clipped apart from the teacher, so that their (summed, K-fold)
+        gradients never shrink the teacher's own steps."""
+        if self.transfer_probes is None:
+            return [list(self.parameters())]
+        probe = {id(p) for p in self.transfer_probes.parameters()}
+        return [[p for p in self.parameters() if id(p) not in probe], list(self.transfer_probes.parameters())]
+
+    @property
+    def transfer_calibration(self) -> TransferCalibration:
+        """What of the local correction unseen classes get (:mod:`labelfactory.models.transfer`)."""
+        return TransferCalibration.from_tensor(self.transfer)
+
+    def set_transfer(self, calibration: TransferCalibration) -> None:
+        self.transfer.copy_(calibration.as_tensor())
+
+    @torch.no_grad()
+    def out_of_fold(self, batch: Batch) -> OutOfFold:
+        """The transfer probes' predictions for the batch's matched seen-class proposals, each from
+        the probe that never saw its GT class (empty without probes or matches)."""
+        empty = OutOfFold.concat([])
+        if self.transfer_probes is None:
+            return empty
+        was_training = self.training
+        self.eval()
+        try:
+            out = self(batch).local
+        finally:
+            self.train(was_training)
+        frames = [q for q in batch.local if q is not None and len(q)]
+        if out is None or not frames:
+            return empty
+        matched = torch.from_numpy(np.concatenate([q.matched for q in frames])) & out.has_cells
+        labels = torch.from_numpy(np.concatenate([q.target_labels for q in frames]))
+        probe_of = {c: j for j, c in enumerate(self.transfer_probes.held_out)}
+        rows = [r for r in torch.nonzero(matched).squeeze(1).tolist() if int(labels[r]) in probe_of]
+        if not rows:
+            return empty
+        r = torch.tensor(rows)
+        j = torch.tensor([probe_of[int(labels[i])] for i in rows])
+        targets = long_side_first(np.concatenate([q.target_boxes for q in frames]), out.swapped)[rows]
+        boxes = long_side_first(np.concatenate([q.boxes for q in frames]), out.swapped)[rows]
+        return OutOfFold(labels[r].numpy().astype(np.int64), boxes, targets.astype(np.float64),
+                         out.probe_correction[j, r].double().numpy(), torch.sigmoid(out.probe_flip_logit[j, r]).double().numpy())
 
     def refine(self, batch: Batch) -> list[RefinedBoxes | None]:
         """Locally refined GBS boxes of every frame (row-aligned with ``batch.local``)."""
@@ -420,17 +520,29 @@ class BEVTeacher(nn.Module):
             return result
         probs = torch.sigmoid(out.logits).numpy().astype(np.float32)
         corr = out.correction.double().numpy()
-        flip = (torch.sigmoid(out.flip_logit) > self.cfg.flip_threshold).numpy()
+        p_flip = torch.sigmoid(out.flip_logit).double().numpy()
+        if out.probe_correction is not None:  # unseen classes: the probes' (validated) correction
+            probe_corr, probe_flip = ensemble(out.probe_correction.double().numpy(),
+                                              torch.sigmoid(out.probe_flip_logit).double().numpy())
         has = out.has_cells.numpy()
         bidx = out.batch_index.numpy()
+        cal = self.transfer_calibration
         for b, q in enumerate(batch.local):
             if q is None or len(q) == 0:
                 continue
             rows = np.flatnonzero(bidx == b)
             c = corr[rows].copy()
+            pf = p_flip[rows].copy()
+            unseen = self.unseen_mask[q.labels].numpy()
+            if out.probe_correction is not None:
+                c[unseen], pf[unseen] = probe_corr[rows][unseen], probe_flip[rows][unseen]
+            c[unseen] = scale_correction(c[unseen], cal.center, cal.size, cal.yaw)  # as far as validated
             c[~self.yaw_defined[q.labels].numpy(), 6:8] = (0.0, 1.0)  # no heading: keep the GBS yaw
-            f = flip[rows] & self.flip_defined[q.labels].numpy()
-            boxes = np.where(has[rows, None], apply_correction(q.boxes, c, f, self.cfg.max_log_scale), q.boxes)
+            threshold = np.where(unseen, cal.flip_threshold, self.cfg.flip_threshold)
+            f = (pf > threshold) & self.flip_defined[q.labels].numpy()
+            seen_as = long_side_first(q.boxes, out.swapped[rows])  # float64, as the stream saw them
+            fixed = long_side_first(apply_correction(seen_as, c, f, self.cfg.max_log_scale), out.swapped[rows], inverse=True)
+            boxes = np.where(has[rows, None], fixed, q.boxes)
             p = np.where(has[rows, None], probs[rows], 0.0).astype(np.float32)
             result[b] = RefinedBoxes(boxes, p[np.arange(rows.size), q.labels], q.labels.copy(), p, has[rows].copy())
         return result

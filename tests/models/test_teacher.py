@@ -48,7 +48,7 @@ def test_lidar_option_and_mlp_decoder():
     assert batch.points is not None
     loss, _ = model.training_loss(batch)
     assert torch.isfinite(loss)
-    no_points = TeacherConfig.tiny(local_points=0, local_geometry="decoder")
+    no_points = TeacherConfig.tiny(local_points=0, local_geometry="decoder", transfer_probes=False)
     assert not InputSpec.for_teacher(no_points).load_points
     with pytest.raises(ValueError, match="no points"):
         model(collate([sample(0, no_points)]))
@@ -194,3 +194,38 @@ def test_unmatched_unseen_proposals_get_no_local_loss():
     unseen = collate([sample(0, cfg, lambda b, n: make_local_queries(box, ["bus"], np.full((1, 7), np.nan), [None]))])
     assert model.training_loss(seen_fp)[1]["local_cls"] > 0  # a GBS false positive is pushed to background
     assert model.training_loss(unseen)[1]["local_cls"] == 0
+
+
+def _same_footprint(a, b):
+    from labelfactory.geometry.boxes import box_corners
+
+    ca, cb = box_corners(np.atleast_2d(a)), box_corners(np.atleast_2d(b))
+    return all(np.abs(ca[i][:, None, :] - cb[i][None, :, :]).sum(-1).min(1).max() < 1e-6 for i in range(len(ca)))
+
+
+def test_long_side_first_is_the_same_box_and_round_trips():
+    from labelfactory.models.teacher import long_side_first
+
+    boxes = np.array([[1.0, 2.0, 0.5, 0.5, 2.5, 1.0, 0.3], [4.0, -1.0, 0.0, 4.5, 1.9, 1.6, -2.9]])
+    swap = np.array([True, False])
+    seen = long_side_first(boxes, swap)
+    assert seen[0, 3] == 2.5 and seen[0, 4] == 0.5 and np.isclose(seen[0, 6], 0.3 + np.pi / 2)
+    np.testing.assert_array_equal(seen[1], boxes[1])
+    assert _same_footprint(seen, boxes)
+    np.testing.assert_allclose(long_side_first(seen, swap, inverse=True), boxes, atol=1e-12)
+
+
+def test_a_barrier_is_refined_the_same_whichever_way_it_is_described():
+    """Width-first (nuScenes) or length-first, the local stream sees one box and returns one footprint;
+    a car (which has a heading) is never re-described, even one wider than long."""
+    model = build_model(CFG, 0)
+    barrier = np.array([[6.0, 2.0, -0.5, 0.5, 2.5, 1.0, 0.4]])
+    turned = np.array([[6.0, 2.0, -0.5, 2.5, 0.5, 1.0, 0.4 + np.pi / 2]])
+    refined = []
+    for b in (barrier, turned):
+        batch = collate([sample(7, local=lambda gt, n: make_local_queries(np.r_[b, np.c_[gt[:1, :3], [[2.0, 4.0, 1.6, 0.0]]]], ["barrier", "car"]))])
+        out = model(batch).local
+        assert out.swapped.tolist() == [bool(b[0, 4] > b[0, 3]), False]
+        refined.append(model.refine(batch)[0].boxes)
+    assert _same_footprint(refined[0][0], refined[1][0])
+    assert refined[0][0, 4] > refined[0][0, 3]  # handed back in the convention it came in
