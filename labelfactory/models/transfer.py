@@ -17,8 +17,7 @@ is chosen on :data:`ALPHAS` / :data:`FLIP_THRESHOLDS` to minimise the mean over 
 (class-balanced: an unseen class is a new class, not more cars) among the settings that make *no*
 held-out class more than :data:`MAX_HARM` worse — a correction that helps cars and trailers but
 hurts construction vehicles would hurt some unseen class too — ties to the smaller change, so a
-component that does not help every held-out class is not applied. What is validated is what is
-applied.
+component that hurts some held-out class is not applied. What is validated is what is applied.
 Seen classes keep the teacher's own local correction (camera BEV + points, trained on them).
 
 Our addition to BEVOpen3D; README ("The label pool") has the measurements that motivated it:
