@@ -191,7 +191,8 @@ def fit(ctx: FitContext) -> None:
     train(model, batches, schedule, work_dir=ctx.work_dir, progress=sys.stderr.isatty(), on_step=log)
     calibration = transfer_calibration(model, items, lambda it: make_sample(it.frame, spec, local=it.local),
                                        cfg.frames_per_batch)
-    model.set_transfer(calibration)
+    if calibration is not None:
+        model.set_transfer(calibration)
     save_artifact(ctx.out_dir, model, {
         "seen_classes": list(split.seen), "unseen_classes": list(split.unseen),
         "stage_config_hash": canonical_hash(cfg.model_dump(mode="json")),
@@ -199,16 +200,16 @@ def fit(ctx: FitContext) -> None:
         "local_queries": int(sum(len(it.local) for it in items)),
         "local_matched": int(sum(int(it.local.matched.sum()) for it in items)),
         "steps": schedule.steps, "history": history_summary(log.read(), cfg.train.log_every),
-        "transfer": calibration.to_json(),
+        "transfer": None if calibration is None else calibration.to_json(),
     })
 
 
-def transfer_calibration(model, items: list[TeacherItem], build, frames_per_batch: int) -> TransferCalibration:
-    """Calibrate what of the local correction unseen classes get from the trained transfer probes'
-    out-of-fold predictions on every training frame (:mod:`labelfactory.models.transfer`); the full
-    correction when the model has no probes."""
+def transfer_calibration(model, items: list[TeacherItem], build, frames_per_batch: int) -> TransferCalibration | None:
+    """Calibrate what of the probes' correction unseen classes get from their out-of-fold predictions
+    on every training frame (:mod:`labelfactory.models.transfer`); None when the model has no probes
+    (unseen classes then get the local stream's own correction)."""
     if model.transfer_probes is None:
-        return TransferCalibration()
+        return None
     parts = []
     starts = range(0, len(items), frames_per_batch)
     for start in track(starts, "teacher: transfer calibration", disable=not sys.stderr.isatty(), console=Console(stderr=True)):

@@ -79,7 +79,7 @@ class TeacherConfig(_Model):
     # Where the centre/size part of the local correction comes from: DEC_phi's output, or a head on
     # the box-normalised point encoding alone (scale-free evidence, no class appearance). Neither
     # transfers to unseen classes on synthetic novel4 (README, "The label pool"); "points" is the
-    # default because it also learns the seen classes' headings best (trailer yaw 3.08 -> 0.52 rad).
+    # default because it also learned the seen classes' headings best there (trailer yaw).
     local_geometry: Literal["decoder", "points"] = "points"
     # Leave-one-seen-class-out transfer probes (labelfactory.models.transfer; need local_points > 0):
     # unseen classes get their validated correction. Off: the local stream's own, all of it.
@@ -87,7 +87,7 @@ class TeacherConfig(_Model):
     # Inference.
     score_threshold: float = 0.05
     max_log_scale: float = 2.0  # local corrections scale sizes by at most exp(±this)
-    flip_threshold: float = 0.5  # a local box turns a half turn when P(flip) exceeds this
+    flip_threshold: float = 0.5  # a seen-class local box turns a half turn when P(flip) exceeds this
 
     @field_validator("unseen_classes")
     @classmethod

@@ -405,7 +405,7 @@ class BEVTeacher(nn.Module):
             if out.probe_correction is not None:
                 zero = zero + out.probe_correction.sum() * 0.0 + out.probe_flip_logit.sum() * 0.0
             return cls_loss, zero, zero, zero, zero
-        targets = torch.from_numpy(long_side_first(np.concatenate([q.target_boxes for q in frames]), out.swapped)).to(out.boxes.dtype)
+        targets = torch.from_numpy(self._targets_long_side_first(frames)).to(out.boxes.dtype)
         code_t, flip_t = encode_correction(out.boxes[rows], targets[rows])
         labels = t_labels[rows]
         weight = torch.ones_like(code_t)
@@ -417,7 +417,8 @@ class BEVTeacher(nn.Module):
         if out.probe_correction is None:
             return cls_loss, box_loss, flip_loss, box_loss * 0.0, flip_loss * 0.0
         held = torch.tensor(self.transfer_probes.held_out)
-        keep = (labels[None, :] != held[:, None]).to(code_t.dtype)  # (K, R): probe j never sees class j
+        # (K, R): probe j never sees class j (nor, whatever the caller passes, an unseen class).
+        keep = ((labels[None, :] != held[:, None]) & ~self.unseen_mask[labels][None, :]).to(code_t.dtype)
         p_norm = keep.sum(dim=1).clamp(min=1.0)
         pc = out.probe_correction[:, rows]
         p_box = F.smooth_l1_loss(pc, code_t.expand_as(pc), reduction="none", beta=1.0 / 9.0) * weight * keep[..., None]
@@ -463,6 +464,16 @@ class BEVTeacher(nn.Module):
     def set_transfer(self, calibration: TransferCalibration) -> None:
         self.transfer.copy_(calibration.as_tensor())
 
+    def _targets_long_side_first(self, frames: list[LocalQueries]) -> np.ndarray:
+        """The frames' local target boxes (M, 7), those of footprint-only query classes described long
+        side first by their own shape (like their query boxes, so that a correction never has to
+        learn a change of description)."""
+        targets = np.concatenate([q.target_boxes for q in frames])
+        labels = np.concatenate([q.labels for q in frames])
+        with np.errstate(invalid="ignore"):  # NaN rows of unmatched queries
+            swap = self.footprint_only[labels].numpy() & (targets[:, 4] > targets[:, 3])
+        return long_side_first(targets, swap)
+
     @torch.no_grad()
     def out_of_fold(self, batch: Batch) -> OutOfFold:
         """The transfer probes' predictions for the batch's matched seen-class proposals, each from
@@ -487,7 +498,7 @@ class BEVTeacher(nn.Module):
             return empty
         r = torch.tensor(rows)
         j = torch.tensor([probe_of[int(labels[i])] for i in rows])
-        targets = long_side_first(np.concatenate([q.target_boxes for q in frames]), out.swapped)[rows]
+        targets = self._targets_long_side_first(frames)[rows]
         boxes = long_side_first(np.concatenate([q.boxes for q in frames]), out.swapped)[rows]
         return OutOfFold(labels[r].numpy().astype(np.int64), boxes, targets.astype(np.float64),
                          out.probe_correction[j, r].double().numpy(), torch.sigmoid(out.probe_flip_logit[j, r]).double().numpy())
@@ -526,7 +537,7 @@ class BEVTeacher(nn.Module):
                                               torch.sigmoid(out.probe_flip_logit).double().numpy())
         has = out.has_cells.numpy()
         bidx = out.batch_index.numpy()
-        cal = self.transfer_calibration
+        cal = self.transfer_calibration if self.transfer_probes is not None else None
         for b, q in enumerate(batch.local):
             if q is None or len(q) == 0:
                 continue
@@ -534,11 +545,12 @@ class BEVTeacher(nn.Module):
             c = corr[rows].copy()
             pf = p_flip[rows].copy()
             unseen = self.unseen_mask[q.labels].numpy()
-            if out.probe_correction is not None:
+            threshold = np.full(rows.size, self.cfg.flip_threshold)
+            if cal is not None:  # unseen classes: the probes' correction, as far as it was validated
                 c[unseen], pf[unseen] = probe_corr[rows][unseen], probe_flip[rows][unseen]
-            c[unseen] = scale_correction(c[unseen], cal.center, cal.size, cal.yaw)  # as far as validated
+                c[unseen] = scale_correction(c[unseen], cal.center, cal.size, cal.yaw)
+                threshold[unseen] = cal.flip_threshold
             c[~self.yaw_defined[q.labels].numpy(), 6:8] = (0.0, 1.0)  # no heading: keep the GBS yaw
-            threshold = np.where(unseen, cal.flip_threshold, self.cfg.flip_threshold)
             f = (pf > threshold) & self.flip_defined[q.labels].numpy()
             seen_as = long_side_first(q.boxes, out.swapped[rows])  # float64, as the stream saw them
             fixed = long_side_first(apply_correction(seen_as, c, f, self.cfg.max_log_scale), out.swapped[rows], inverse=True)

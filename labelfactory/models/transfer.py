@@ -17,8 +17,11 @@ is chosen on :data:`ALPHAS` / :data:`FLIP_THRESHOLDS` to minimise the mean over 
 (class-balanced: an unseen class is a new class, not more cars) among the settings that make *no*
 held-out class more than :data:`MAX_HARM` worse — a correction that helps cars and trailers but
 hurts construction vehicles would hurt some unseen class too — ties to the smaller change, so a
-component that hurts some held-out class is not applied. What is validated is what is applied.
-Seen classes keep the teacher's own local correction (camera BEV + points, trained on them).
+component that hurts some held-out class is not applied. The calibration validates single probes
+(each held-out class has exactly one probe that never saw it); an unseen class has K such probes,
+and gets their mean — an ensemble, whose averaged corrections and flip probabilities are, if
+anything, smaller than a single probe's, so the validated shrinkages and threshold err on the safe
+side. Seen classes keep the teacher's own local correction (camera BEV + points, trained on them).
 
 Our addition to BEVOpen3D; README ("The label pool") has the measurements that motivated it:
 corrections read from the teacher's shared features fit seen classes and do not transfer.
@@ -49,8 +52,8 @@ MAX_HARM = 0.02
 
 @dataclass(frozen=True)
 class TransferCalibration:
-    """How much of the local correction unseen classes get: shrinkage of the centre offset, the log
-    size scaling and the yaw residual (each in [0, 1]), and the flip threshold (1 = never).
+    """How much of the probes' correction unseen classes get: shrinkage of the centre offset, the
+    log size scaling and the yaw residual (each in [0, 1]), and the flip threshold (1 = never).
     ``per_class``: the held-out classes' errors behind the choice (GBS, full correction, chosen)."""
 
     center: float = 1.0

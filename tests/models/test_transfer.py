@@ -15,7 +15,9 @@ from tests.models.test_teacher import sample
 
 def _oof(classes, n, gbs_error, predicted, flip_right=None, seed=0):
     """Out-of-fold rows: GT boxes, GBS boxes = GT with ``gbs_error`` (centre m along x, log length,
-    yaw rad; reversed heading where ``flip_right``), and probe corrections ``predicted(code)``."""
+    yaw rad), and probe corrections ``predicted(code)``. ``flip_right=None``: headings right, every
+    flip probability 0.9; otherwise every GBS heading reversed, flip probability 0.9 if
+    ``flip_right`` else 0.1."""
     rng = np.random.default_rng(seed)
     labels, boxes, targets, corr, flips = [], [], [], [], []
     for c in classes:
@@ -165,3 +167,31 @@ def test_the_teacher_trains_the_same_with_and_without_probes():
         weights.append({k: v for k, v in model.state_dict().items() if not k.startswith("transfer")})
     assert weights[0].keys() == weights[1].keys()
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+def test_out_of_fold_rows_come_from_the_probe_that_held_their_class_out():
+    cfg = TeacherConfig.tiny(unseen_classes=("truck",))
+    model = build_model(cfg, 0)
+    batch = collate([sample(3, cfg, _gbs_shifted, n=6)])
+    oof = model.out_of_fold(batch)
+    model.eval()
+    with torch.no_grad():
+        out = model(batch).local
+    q = batch.local[0]
+    rows = np.flatnonzero(q.matched & ~np.isin(q.target_labels, [CLASS_INDEX["truck"]]))
+    assert len(oof.labels) == rows.size > 1 and len(set(oof.labels.tolist())) > 1
+    for k, r in enumerate(rows):
+        j = model.transfer_probes.held_out.index(int(q.target_labels[r]))
+        np.testing.assert_allclose(oof.correction[k], out.probe_correction[j, r].double().numpy())
+        assert not np.allclose(oof.correction[k], out.probe_correction[(j + 1) % len(model.transfer_probes.held_out), r])
+
+
+def test_without_probes_unseen_classes_get_the_local_streams_own_correction():
+    cfg = TeacherConfig.tiny(unseen_classes=("truck",), transfer_probes=False, flip_threshold=0.0)
+    model = build_model(cfg, 0)
+    held = collate([sample(100, cfg, lambda gt, n: make_local_queries(gt[:1], ["truck"]))])
+    model.eval()
+    with torch.no_grad():
+        out = model(held).local
+    own = apply_correction(held.local[0].boxes, out.correction.double().numpy(), np.ones(1, bool), cfg.max_log_scale)
+    np.testing.assert_allclose(model.refine(held)[0].boxes, own, atol=1e-6)  # flip_threshold 0: always flipped
