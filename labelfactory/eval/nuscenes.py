@@ -196,6 +196,12 @@ def box_errors(pred: np.ndarray, gt: np.ndarray, classes: list[str]) -> dict[str
     }
 
 
+def mean_error(err: np.ndarray) -> float | None:
+    """Mean of the finite entries of per-pair errors (:func:`box_errors`), None when there are none
+    (e.g. the yaw of cones)."""
+    return float(np.nanmean(err)) if np.isfinite(err).any() else None
+
+
 def cummean(x: np.ndarray) -> np.ndarray:
     """NaN-aware cumulative mean; all-NaN input gives ones (devkit ``cummean``)."""
     x = np.asarray(x)

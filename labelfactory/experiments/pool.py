@@ -32,7 +32,7 @@ from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS, Spli
 from labelfactory.data.rows import frame_from_row, gt_table
 from labelfactory.errors import StageError
 from labelfactory.eval.config import CVPR_2019_CLASS_RANGE
-from labelfactory.eval.nuscenes import angle_diff, box_errors
+from labelfactory.eval.nuscenes import angle_diff, box_errors, mean_error
 from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.report import proposal_report
 from labelfactory.report.model import ProposalReport
@@ -111,8 +111,7 @@ def paired_refinement(gbs: pa.Table, local: pa.Table, gt: pa.Table, frames: list
                     "improved": float((e1[key][ok] < e0[key][ok]).mean()), "pairs": int(ok.sum())}
     flips = heading_flips(np.asarray(pairs_before), np.asarray(pairs_after), np.asarray(pairs_gt), pairs_cls)
     out["per_class"] = {
-        c: {key: {"gbs": float(np.nanmean(e0[key][m])) if np.isfinite(e0[key][m]).any() else None,
-                  "local": float(np.nanmean(e1[key][m])) if np.isfinite(e1[key][m]).any() else None}
+        c: {key: {"gbs": mean_error(e0[key][m]), "local": mean_error(e1[key][m])}
             for key in ("center", "scale", "yaw")} | {"pairs": int(m.sum()), "flips": flips.get(c)}
         for c in sorted(set(pairs_cls)) for m in [np.asarray(pairs_cls) == c]
     }

@@ -272,7 +272,7 @@ class BEVTeacher(nn.Module):
         counts = [0 if q is None else len(q) for q in local]
         if sum(counts) == 0:
             return None
-        frames = [q for q in local if q is not None and len(q)]
+        frames = _query_frames(batch)
         labels = np.concatenate([q.labels for q in frames])
         raw = np.concatenate([q.boxes for q in frames])
         swapped = self.footprint_only[labels].numpy() & (raw[:, 4] > raw[:, 3])
@@ -387,9 +387,8 @@ class BEVTeacher(nn.Module):
     def _local_loss(self, out: LocalOutput, batch: Batch) -> tuple[torch.Tensor, ...]:
         """Local classification, box (:data:`LOCAL_CODE`) and flip losses, normalised by the matches,
         and the transfer probes' box and flip losses (each probe: every matched row but its class's)."""
-        frames = [q for q in batch.local if q is not None and len(q)]
-        matched = torch.from_numpy(np.concatenate([q.matched for q in frames])) & out.has_cells
-        t_labels = torch.from_numpy(np.concatenate([q.target_labels for q in frames]))
+        frames = _query_frames(batch)
+        matched, t_labels = _matched_targets(out, frames)
         proposal_labels = torch.from_numpy(np.concatenate([q.labels for q in frames]))
         cls_target = torch.zeros_like(out.logits)
         rows = torch.nonzero(matched).squeeze(1)
@@ -435,12 +434,7 @@ class BEVTeacher(nn.Module):
         """One frozen forward pass: per frame, the refined local boxes (None without local queries), the
         global detections (score = sigmoid(class logit) x heatmap peak score, at the query's class,
         kept when >= ``score_threshold``) and the top-``num_proposals`` heatmap proposals for HPD."""
-        was_training = self.training
-        self.eval()
-        try:
-            out = self(batch)
-        finally:
-            self.train(was_training)
+        out = self._frozen_forward(batch)
         thr = self.cfg.score_threshold if score_threshold is None else score_threshold
         k = self.cfg.num_queries if num_proposals is None else num_proposals
         proposals = extract_proposals(torch.sigmoid(out.heatmap_logits), self.grid, k, self.cfg.peak_kernel)
@@ -481,27 +475,30 @@ class BEVTeacher(nn.Module):
         empty = OutOfFold.concat([])
         if self.transfer_probes is None:
             return empty
-        was_training = self.training
-        self.eval()
-        try:
-            out = self(batch).local
-        finally:
-            self.train(was_training)
-        frames = [q for q in batch.local if q is not None and len(q)]
-        if out is None or not frames:
+        out = self._frozen_forward(batch).local
+        if out is None:
             return empty
-        matched = torch.from_numpy(np.concatenate([q.matched for q in frames])) & out.has_cells
-        labels = torch.from_numpy(np.concatenate([q.target_labels for q in frames]))
-        probe_of = {c: j for j, c in enumerate(self.transfer_probes.held_out)}
-        rows = [r for r in torch.nonzero(matched).squeeze(1).tolist() if int(labels[r]) in probe_of]
-        if not rows:
+        frames = _query_frames(batch)
+        matched, labels = _matched_targets(out, frames)
+        held = torch.tensor(self.transfer_probes.held_out)
+        r = torch.nonzero(matched & torch.isin(labels, held)).squeeze(1)
+        if r.numel() == 0:
             return empty
-        r = torch.tensor(rows)
-        j = torch.tensor([probe_of[int(labels[i])] for i in rows])
+        j = (labels[r, None] == held[None, :]).to(torch.int64).argmax(dim=1)  # the probe that held it out
+        rows = r.numpy()
         targets = self._targets_long_side_first(frames)[rows]
         boxes = long_side_first(np.concatenate([q.boxes for q in frames]), out.swapped)[rows]
         return OutOfFold(labels[r].numpy().astype(np.int64), boxes, targets.astype(np.float64),
                          out.probe_correction[j, r].double().numpy(), torch.sigmoid(out.probe_flip_logit[j, r]).double().numpy())
+
+    def _frozen_forward(self, batch: Batch) -> TeacherOutput:
+        """``self(batch)`` in eval mode, the caller's mode restored."""
+        was_training = self.training
+        self.eval()
+        try:
+            return self(batch)
+        finally:
+            self.train(was_training)
 
     def refine(self, batch: Batch) -> list[RefinedBoxes | None]:
         """Locally refined GBS boxes of every frame (row-aligned with ``batch.local``)."""
@@ -558,6 +555,19 @@ class BEVTeacher(nn.Module):
             p = np.where(has[rows, None], probs[rows], 0.0).astype(np.float32)
             result[b] = RefinedBoxes(boxes, p[np.arange(rows.size), q.labels], q.labels.copy(), p, has[rows].copy())
         return result
+
+
+def _query_frames(batch: Batch) -> list[LocalQueries]:
+    """The batch's local queries of the frames that have any, in batch order (the row order of
+    :class:`LocalOutput`)."""
+    return [q for q in batch.local if q is not None and len(q)]
+
+
+def _matched_targets(out: LocalOutput, frames: list[LocalQueries]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per local row (M,): whether it has a GT target and lies on the grid, and its target class
+    (-1 where unmatched)."""
+    matched = torch.from_numpy(np.concatenate([q.matched for q in frames])) & out.has_cells
+    return matched, torch.from_numpy(np.concatenate([q.target_labels for q in frames]))
 
 
 def _empty_refined(q: LocalQueries, num_classes: int) -> RefinedBoxes:

@@ -36,7 +36,7 @@ import torch
 from torch import nn
 
 from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS
-from labelfactory.eval.nuscenes import box_errors
+from labelfactory.eval.nuscenes import box_errors, mean_error
 from labelfactory.models.box_points import BoxPointEncoder, BoxPoints
 from labelfactory.models.decoder import prediction_head
 
@@ -180,12 +180,9 @@ def calibrate(oof: OutOfFold, max_log_scale: float, min_pairs: int = MIN_PAIRS,
     e_gbs = box_errors(oof.boxes, oof.targets, names)
     e_full = box_errors(boxes_with(1.0, 1.0, 1.0, 0.5), oof.targets, names)
     e_cal = box_errors(boxes_with(center, size, yaw, threshold), oof.targets, names)
-    per_class = {c: {"pairs": counts[c]} | {key: {"gbs": _mean(e_gbs[key][cls == c]), "full": _mean(e_full[key][cls == c]),
-                                                  "calibrated": _mean(e_cal[key][cls == c])}
+    per_class = {c: {"pairs": counts[c]} | {key: {"gbs": mean_error(e_gbs[key][cls == c]),
+                                                  "full": mean_error(e_full[key][cls == c]),
+                                                  "calibrated": mean_error(e_cal[key][cls == c])}
                                             for key in ("center", "scale", "yaw")}
                  for c in voters}
     return TransferCalibration(float(center), float(size), float(yaw), float(threshold), per_class)
-
-
-def _mean(v: np.ndarray) -> float | None:
-    return float(np.nanmean(v)) if np.isfinite(v).any() else None
