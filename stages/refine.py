@@ -3,9 +3,9 @@
 Per frame, one forward pass of the teacher with all the frame's GBS proposals as local queries
 (the query set it was trained with); rows are written for the **unseen-class** ones:
 
-* ``source = "local"``: each in-range proposal rectified by the local stream (box correction,
-  of which unseen classes get what the teacher's transfer calibration validated on held-out seen
-  classes, :mod:`labelfactory.models.transfer`), ``parents = [proposal_id]``. Class: ``local_class = "gbs"`` keeps the 2D detector's class,
+* ``source = "local"``: each in-range proposal rectified by the local stream (the return cover and
+  box correction that the teacher's transfer calibration validated on held-out seen classes,
+  :mod:`labelfactory.models.transfer`), ``parents = [proposal_id]``. Class: ``local_class = "gbs"`` keeps the 2D detector's class,
   ``"teacher"`` takes the teacher's most probable unseen class. Score: ``local_score = "gbs"``
   keeps the GBS score, ``"teacher"`` the teacher's probability of the class, ``"geometric"``
   their geometric mean. Proposals outside the teacher's BEV grid cannot be rectified and are
@@ -95,7 +95,7 @@ def run_frame(ctx: FrameContext) -> pa.Table:
 
 STAGE = Stage(
     name="refine",
-    version="3",
+    version="4",
     kind="map",
     config_type=RefineConfig,
     inputs=("ingest", "gbs", "teacher"),

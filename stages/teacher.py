@@ -219,7 +219,7 @@ def transfer_calibration(model, items: list[TeacherItem], build, frames_per_batc
 
 STAGE = Stage(
     name="teacher",
-    version="3",
+    version="4",
     kind="fit",
     config_type=TeacherStageConfig,
     inputs=("ingest", "gbs", "match"),

@@ -32,7 +32,8 @@ Flip and residual-yaw losses are masked for classes whose heading is undefined
 correction network per seen class, trained on every other seen class, predicts that class out of
 fold; unseen classes are corrected by the probes' ensemble, shrunk per component as far as the
 out-of-fold errors validate it (:attr:`BEVTeacher.transfer_calibration`, calibrated by the teacher
-stage, saved with the weights). Seen classes get the local stream's own correction.
+stage, saved with the weights), after the class-agnostic return cover the same calibration chose
+(:mod:`labelfactory.models.cover`). Seen classes get the local stream's own correction.
 """
 
 from __future__ import annotations
@@ -59,7 +60,8 @@ from labelfactory.models.lifting import lift_heights, lift_to_bev
 from labelfactory.models.losses import masked_l1, masked_smooth_l1, sigmoid_focal_loss
 from labelfactory.models.posenc import sinusoidal_2d
 from labelfactory.models.rasterize import box_cells, box_max_pool
-from labelfactory.models.transfer import OutOfFold, TransferCalibration, TransferProbes, ensemble, scale_correction
+from labelfactory.models.cover import return_extremes
+from labelfactory.models.transfer import COVER_REACHES, OutOfFold, TransferCalibration, TransferProbes, ensemble, scale_correction
 
 #: Global box code: centre offset in cells from the query's cell centre, z (m), log sizes, yaw sin/cos.
 GLOBAL_CODE: tuple[str, ...] = ("off_x", "off_y", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw")
@@ -488,8 +490,10 @@ class BEVTeacher(nn.Module):
         rows = r.numpy()
         targets = self._targets_long_side_first(frames)[rows]
         boxes = long_side_first(np.concatenate([q.boxes for q in frames]), out.swapped)[rows]
+        extremes = return_extremes(batch.points, batch.point_batch, torch.from_numpy(boxes), out.batch_index[r], COVER_REACHES)
         return OutOfFold(labels[r].numpy().astype(np.int64), boxes, targets.astype(np.float64),
-                         out.probe_correction[j, r].double().numpy(), torch.sigmoid(out.probe_flip_logit[j, r]).double().numpy())
+                         out.probe_correction[j, r].double().numpy(), torch.sigmoid(out.probe_flip_logit[j, r]).double().numpy(),
+                         extremes)
 
     def _frozen_forward(self, batch: Batch) -> TeacherOutput:
         """``self(batch)`` in eval mode, the caller's mode restored."""
@@ -535,6 +539,7 @@ class BEVTeacher(nn.Module):
         has = out.has_cells.numpy()
         bidx = out.batch_index.numpy()
         cal = self.transfer_calibration if self.transfer_probes is not None else None
+        covered = self._covered(out, batch, cal)
         for b, q in enumerate(batch.local):
             if q is None or len(q) == 0:
                 continue
@@ -550,11 +555,23 @@ class BEVTeacher(nn.Module):
             c[~self.yaw_defined[q.labels].numpy(), 6:8] = (0.0, 1.0)  # no heading: keep the GBS yaw
             f = (pf > threshold) & self.flip_defined[q.labels].numpy()
             seen_as = long_side_first(q.boxes, out.swapped[rows])  # float64, as the stream saw them
+            if covered is not None:  # unseen classes: their return cover first
+                seen_as[unseen] = covered[rows][unseen]
             fixed = long_side_first(apply_correction(seen_as, c, f, self.cfg.max_log_scale), out.swapped[rows], inverse=True)
             boxes = np.where(has[rows, None], fixed, q.boxes)
             p = np.where(has[rows, None], probs[rows], 0.0).astype(np.float32)
             result[b] = RefinedBoxes(boxes, p[np.arange(rows.size), q.labels], q.labels.copy(), p, has[rows].copy())
         return result
+
+    def _covered(self, out: LocalOutput, batch: Batch, cal: TransferCalibration | None) -> np.ndarray | None:
+        """The local rows' boxes (M, 7) as the stream saw them, moved to cover their returns as
+        ``cal`` says (None when it says nothing is moved). Only unseen-class rows use them."""
+        if cal is None or (cal.cover_cap <= 0 and cal.top is None):
+            return None
+        boxes = long_side_first(np.concatenate([q.boxes for q in _query_frames(batch)]), out.swapped)
+        reaches = (cal.cover_cap + cal.cover_margin,) if cal.cover_cap > 0 else ()
+        extremes = return_extremes(batch.points, batch.point_batch, torch.from_numpy(boxes), out.batch_index, reaches)
+        return cal.cover(boxes, extremes)
 
 
 def _query_frames(batch: Batch) -> list[LocalQueries]:

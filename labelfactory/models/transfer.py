@@ -23,6 +23,14 @@ and gets their mean — an ensemble, whose averaged corrections and flip probabi
 anything, smaller than a single probe's, so the validated shrinkages and threshold err on the safe
 side. Seen classes keep the teacher's own local correction (camera BEV + points, trained on them).
 
+Before the probes' correction, an unseen box gets the **return cover**
+(:mod:`labelfactory.models.cover`): shifted so that its faces enclose the LiDAR returns around them
+(margin and cap from :data:`COVER_MARGINS` x :data:`COVER_CAPS`, or off) and its top raised to the
+highest return (:data:`TOP_MARGINS`, or off). The cover has no learned or class-specific part —
+three numbers — so every seen class is held out from it; they are chosen first, by the same
+rule (centre error for the shift, scale error for the top), and the shrinkages after it, on the
+covered boxes. "No class more than :data:`MAX_HARM` worse" is always against the GBS box itself.
+
 Our addition to BEVOpen3D; README ("The label pool") has the measurements that motivated it:
 corrections read from the teacher's shared features fit seen classes and do not transfer.
 """
@@ -38,6 +46,7 @@ from torch import nn
 from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS
 from labelfactory.eval.nuscenes import box_errors, mean_error
 from labelfactory.models.box_points import BoxPointEncoder, BoxPoints
+from labelfactory.models.cover import ReturnExtremes, cover_returns
 from labelfactory.models.decoder import prediction_head
 
 #: Shrinkage values tried for the centre, size and yaw-residual components.
@@ -48,30 +57,52 @@ FLIP_THRESHOLDS: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 MIN_PAIRS = 10
 #: A setting is allowed only if no held-out class gets more than this much (relative) worse.
 MAX_HARM = 0.02
+#: Return cover (:mod:`labelfactory.models.cover`) settings tried: shift margins x caps (metres)
+#: and top margins (metres); "off" is always tried first.
+COVER_MARGINS: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15)
+COVER_CAPS: tuple[float, ...] = (0.1, 0.25, 0.5)
+TOP_MARGINS: tuple[float, ...] = (0.0, 0.05, 0.1)
+#: The windows (cap + margin) the calibration needs the return extremes of.
+COVER_REACHES: tuple[float, ...] = tuple(sorted({round(c + m, 6) for c in COVER_CAPS for m in COVER_MARGINS}))
 
 
 @dataclass(frozen=True)
 class TransferCalibration:
-    """How much of the probes' correction unseen classes get: shrinkage of the centre offset, the
-    log size scaling and the yaw residual (each in [0, 1]), and the flip threshold (1 = never).
-    ``per_class``: the held-out classes' errors behind the choice (GBS, full correction, chosen)."""
+    """What unseen classes get: the return cover of their GBS box (:mod:`labelfactory.models.cover`:
+    shift ``cover_margin``/``cover_cap`` metres, 0 cap = no shift; top ``top_margin`` metres, negative
+    = no rise), then the probes' correction with the centre offset, log size scaling and yaw residual
+    shrunk by ``center``/``size``/``yaw`` (each in [0, 1]) and the flip threshold (1 = never).
+    ``per_class``: the held-out classes' errors behind the choice (GBS, cover alone, full correction,
+    chosen)."""
 
     center: float = 1.0
     size: float = 1.0
     yaw: float = 1.0
     flip_threshold: float = 0.5
+    cover_margin: float = 0.0
+    cover_cap: float = 0.0
+    top_margin: float = -1.0
     per_class: dict = field(default_factory=dict, compare=False)
 
+    @property
+    def top(self) -> float | None:
+        """The top margin, None when the top is not raised."""
+        return None if self.top_margin < 0 else self.top_margin
+
     def as_tensor(self) -> torch.Tensor:
-        return torch.tensor([self.center, self.size, self.yaw, self.flip_threshold], dtype=torch.float64)
+        return torch.tensor([self.center, self.size, self.yaw, self.flip_threshold, self.cover_margin, self.cover_cap,
+                             self.top_margin], dtype=torch.float64)
 
     @classmethod
     def from_tensor(cls, t: torch.Tensor) -> "TransferCalibration":
-        c, s, y, f = (float(v) for v in t.tolist())
-        return cls(c, s, y, f)
+        return cls(*(float(v) for v in t.tolist()))
+
+    def cover(self, boxes: np.ndarray, extremes: ReturnExtremes) -> np.ndarray:
+        """``boxes`` (M, 7) with this calibration's return cover applied."""
+        return cover_returns(boxes, extremes, self.cover_margin, self.cover_cap, self.top)
 
     def to_json(self) -> dict:
-        return asdict(self)
+        return asdict(self) | {"top_margin": self.top}
 
 
 def scale_correction(correction: np.ndarray, center: float, size: float, yaw: float) -> np.ndarray:
@@ -124,65 +155,78 @@ def ensemble(correction: np.ndarray, flip_prob: np.ndarray) -> tuple[np.ndarray,
 class OutOfFold:
     """Out-of-fold predictions for matched seen-class proposals: ``labels`` (N,) their GT class,
     ``boxes``/``targets`` (N, 7), ``correction`` (N, 8) and ``flip_prob`` (N,) of the probe that
-    never saw that class."""
+    never saw that class, and the ``extremes`` of the returns around each box for every window of
+    :data:`COVER_REACHES`."""
 
     labels: np.ndarray
     boxes: np.ndarray
     targets: np.ndarray
     correction: np.ndarray
     flip_prob: np.ndarray
+    extremes: ReturnExtremes
+
+    FIELDS = ("labels", "boxes", "targets", "correction", "flip_prob")
 
     @classmethod
     def concat(cls, parts: list["OutOfFold"]) -> "OutOfFold":
+        extremes = ReturnExtremes.concat([p.extremes for p in parts], COVER_REACHES)
         if not parts:
-            return cls(np.zeros(0, np.int64), np.zeros((0, 7)), np.zeros((0, 7)), np.zeros((0, 8)), np.zeros(0))
-        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("labels", "boxes", "targets",
-                                                                               "correction", "flip_prob")))
+            return cls(np.zeros(0, np.int64), np.zeros((0, 7)), np.zeros((0, 7)), np.zeros((0, 8)), np.zeros(0), extremes)
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in cls.FIELDS), extremes)
 
 
 def calibrate(oof: OutOfFold, max_log_scale: float, min_pairs: int = MIN_PAIRS,
               max_harm: float = MAX_HARM) -> TransferCalibration:
-    """Choose the shrinkages and flip threshold that minimise the class-balanced mean error of the
-    out-of-fold corrections without making any held-out class's mean error more than ``max_harm``
-    (relative) worse than GBS's (module doc). Without any held-out class of ``min_pairs`` pairs
-    nothing is validated, and unseen classes get no correction (all shrinkages 0, threshold 1)."""
+    """Choose the return cover, then the shrinkages and flip threshold of the correction applied on
+    top of it, each minimising the class-balanced mean error of the out-of-fold boxes without making
+    any held-out class's mean error more than ``max_harm`` (relative) worse than GBS's (module doc;
+    the cover has no class-specific part, so every seen class is held out from it). Without any
+    held-out class of ``min_pairs`` pairs nothing is validated, and unseen classes get nothing."""
     from labelfactory.models.teacher import apply_correction
 
     names = [CLASSES[i] for i in oof.labels]
     counts = {c: int(np.sum(oof.labels == i)) for i, c in enumerate(CLASSES)}
     voters = [c for c in CLASSES if counts[c] >= min_pairs]
     if not voters:
-        return TransferCalibration(0.0, 0.0, 0.0, 1.0, {})
+        return TransferCalibration(0.0, 0.0, 0.0, 1.0, per_class={})
     cls = np.asarray(names, dtype=object)
     heading = np.array([n not in HEADINGLESS and n not in HALF_TURN_SYMMETRIC for n in names], dtype=bool)
 
     def per_class_means(err: np.ndarray) -> np.ndarray:
-        return np.array([np.nanmean(err[cls == c]) for c in voters if np.isfinite(err[cls == c]).any()])
+        return np.array([np.nanmean(err[cls == c]) if np.isfinite(err[cls == c]).any() else np.nan for c in voters])
 
-    def boxes_with(center=0.0, size=0.0, yaw=0.0, threshold=1.0):
-        k = scale_correction(oof.correction, center, size, yaw)
-        return apply_correction(oof.boxes, k, heading & (oof.flip_prob > threshold), max_log_scale)
+    reference = {k: per_class_means(v) for k, v in box_errors(oof.boxes, oof.targets, names).items()}
 
     def best(grid, key, make):
         """The setting of least class-balanced mean error among those that make no held-out class
-        more than ``max_harm`` worse than leaving the boxes alone (``grid[0]`` is no change)."""
-        errs = [per_class_means(box_errors(make(v), oof.targets, names)[key]) for v in grid]
-        if errs[0].size == 0:
+        more than ``max_harm`` worse than GBS (ties: the first, ``grid[0]`` being no change)."""
+        ref = reference[key]
+        ok_cls = np.isfinite(ref)
+        if not ok_cls.any():
             return grid[0]
-        harmless = [bool(np.all(e <= errs[0] * (1 + max_harm) + 1e-12)) for e in errs]
+        errs = [per_class_means(box_errors(make(v), oof.targets, names)[key])[ok_cls] for v in grid]
+        harmless = [bool(np.all(e <= ref[ok_cls] * (1 + max_harm) + 1e-12)) for e in errs]
         scores = [float(np.mean(e)) if ok else np.inf for e, ok in zip(errs, harmless)]
         return grid[int(np.argmin(np.round(scores, 9)))]  # first minimum: the smaller change
+
+    shift_grid = [(0.0, 0.0)] + [(m, c) for c in COVER_CAPS for m in COVER_MARGINS]
+    margin, cap = best(shift_grid, "center", lambda mc: cover_returns(oof.boxes, oof.extremes, mc[0], mc[1], None))
+    top = best([None, *TOP_MARGINS], "scale", lambda t: cover_returns(oof.boxes, oof.extremes, margin, cap, t))
+    base = cover_returns(oof.boxes, oof.extremes, margin, cap, top)
+
+    def boxes_with(center=0.0, size=0.0, yaw=0.0, threshold=1.0):
+        k = scale_correction(oof.correction, center, size, yaw)
+        return apply_correction(base, k, heading & (oof.flip_prob > threshold), max_log_scale)
 
     center = best(ALPHAS, "center", lambda a: boxes_with(center=a))
     size = best(ALPHAS, "scale", lambda a: boxes_with(size=a))
     combos = [(a, t) for t in reversed(FLIP_THRESHOLDS) for a in ALPHAS]  # no flip, no turn first
     yaw, threshold = best(combos, "yaw", lambda at: boxes_with(yaw=at[0], threshold=at[1]))
-    e_gbs = box_errors(oof.boxes, oof.targets, names)
-    e_full = box_errors(boxes_with(1.0, 1.0, 1.0, 0.5), oof.targets, names)
-    e_cal = box_errors(boxes_with(center, size, yaw, threshold), oof.targets, names)
-    per_class = {c: {"pairs": counts[c]} | {key: {"gbs": mean_error(e_gbs[key][cls == c]),
-                                                  "full": mean_error(e_full[key][cls == c]),
-                                                  "calibrated": mean_error(e_cal[key][cls == c])}
+    stages = {"gbs": oof.boxes, "cover": base, "full": boxes_with(1.0, 1.0, 1.0, 0.5),
+              "calibrated": boxes_with(center, size, yaw, threshold)}
+    errors = {k: box_errors(v, oof.targets, names) for k, v in stages.items()}
+    per_class = {c: {"pairs": counts[c]} | {key: {s: mean_error(errors[s][key][cls == c]) for s in stages}
                                             for key in ("center", "scale", "yaw")}
                  for c in voters}
-    return TransferCalibration(float(center), float(size), float(yaw), float(threshold), per_class)
+    return TransferCalibration(float(center), float(size), float(yaw), float(threshold), float(margin), float(cap),
+                               -1.0 if top is None else float(top), per_class)

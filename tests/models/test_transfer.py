@@ -9,7 +9,8 @@ import torch
 from labelfactory.classes import CLASS_INDEX
 from labelfactory.models import TeacherConfig, TrainConfig, build_model, collate, make_local_queries, train
 from labelfactory.models.teacher import apply_correction, encode_correction
-from labelfactory.models.transfer import OutOfFold, TransferCalibration, calibrate, ensemble, scale_correction
+from labelfactory.models.cover import ReturnExtremes
+from labelfactory.models.transfer import COVER_REACHES, OutOfFold, TransferCalibration, calibrate, ensemble, scale_correction
 from tests.models.test_teacher import sample
 
 
@@ -32,8 +33,9 @@ def _oof(classes, n, gbs_error, predicted, flip_right=None, seed=0):
         targets.append(gt)
         corr.append(predicted(code.numpy()))
         flips.append(np.full(n, 0.9 if flip_right else 0.1) if flip_right is not None else np.full(n, 0.9))
+    m = sum(len(b) for b in boxes)
     return OutOfFold(np.concatenate(labels), np.concatenate(boxes), np.concatenate(targets), np.concatenate(corr),
-                     np.concatenate(flips))
+                     np.concatenate(flips), ReturnExtremes.no_returns(m, COVER_REACHES))
 
 
 def test_ensemble_averages_corrections_and_flip_probabilities():
