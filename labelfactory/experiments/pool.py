@@ -213,12 +213,18 @@ def _markdown(rows: list[dict], paired: dict, all_classes: dict, transfer: dict 
 def _transfer_lines(t: dict) -> list[str]:
     """The teacher's leave-one-seen-class-out transfer calibration (``model.json``'s ``transfer``)."""
     flip = "never" if t["flip_threshold"] >= 1.0 else f"P(flip) > {t['flip_threshold']:g}"
-    lines = ["", f"Transfer calibration (leave one seen class out; training frames): unseen classes get centre x "
-             f"{t['center']:g}, size x {t['size']:g}, yaw residual x {t['yaw']:g}, flip {flip}. Each held-out seen class "
-             "predicted by the probe that never saw it, GBS -> full correction -> calibrated:", "",
+    cap, top = t.get("cover_cap", 0.0), t.get("top_margin")
+    shift = f"shift (margin {t['cover_margin']:g} m, cap {cap:g} m)" if cap > 0 else "no shift"
+    rise = "no rise" if top is None else f"top raised to the highest return + {top:g} m"
+    stages = ("gbs", "cover", "full", "calibrated") if "cover_cap" in t else ("gbs", "full", "calibrated")
+    lines = ["", f"Transfer calibration (leave one seen class out; training frames): unseen classes get the return "
+             f"cover ({shift}, {rise}), then centre x {t['center']:g}, size x {t['size']:g}, yaw residual x {t['yaw']:g}, "
+             f"flip {flip}. Each held-out seen class predicted by the probe that never saw it, "
+             + " -> ".join({"gbs": "GBS", "cover": "cover", "full": "full correction", "calibrated": "calibrated"}[s]
+                           for s in stages) + ":", "",
              "| held-out class | pairs | center | scale | yaw |", "|---|---:|---:|---:|---:|"]
     for c, v in t.get("per_class", {}).items():
-        cells = [" -> ".join(_fmt(v[k][s]) for s in ("gbs", "full", "calibrated")) for k in ("center", "scale", "yaw")]
+        cells = [" -> ".join(_fmt(v[k][s]) for s in stages) for k in ("center", "scale", "yaw")]
         lines.append(f"| {c} | {v['pairs']} | " + " | ".join(cells) + " |")
     return lines
 

@@ -50,6 +50,8 @@ def test_eval_and_pool_report_on_held_out_frames(chain_run, tmp_path):
         assert row["AP"] is None or 0.0 <= row["AP"] <= 1.0
     assert "| fused |" in md
     assert "all_class_rectification" in result
+    t = result["transfer_calibration"]  # what unseen classes get, and the evidence behind it
+    assert t is not None and {"cover_margin", "cover_cap", "top_margin"} <= set(t) and "return cover" in md
     # The all-class pass re-runs the frozen teacher with refine's query set: on unseen classes it
     # reproduces refine's rectified boxes exactly; it also covers the seen classes.
     split = cfg.classes.split_obj()
