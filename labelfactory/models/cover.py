@@ -65,17 +65,14 @@ class ReturnExtremes:
     def no_returns(cls, m: int, reaches: Sequence[float]) -> "ReturnExtremes":
         """The extremes of ``m`` boxes without a single return around them."""
         r = len(reaches)
-        return cls(tuple(float(v) for v in reaches), np.full((m, r, 2), np.inf), np.full((m, r, 2), -np.inf), np.full(m, -np.inf),
-                   np.zeros(m, np.int64))
+        return cls(tuple(float(v) for v in reaches), np.full((m, r, 2), np.inf), np.full((m, r, 2), -np.inf),
+                   np.full(m, -np.inf), np.zeros(m, np.int64))
 
     @classmethod
     def concat(cls, parts: list["ReturnExtremes"], reaches: Sequence[float]) -> "ReturnExtremes":
         if not parts:
             return cls.no_returns(0, reaches)
         return cls(tuple(reaches), *(np.concatenate([getattr(p, f) for p in parts]) for f in ("lo", "hi", "top", "inside")))
-
-    def select(self, rows: np.ndarray) -> "ReturnExtremes":
-        return ReturnExtremes(self.reaches, self.lo[rows], self.hi[rows], self.top[rows], self.inside[rows])
 
     def reach_index(self, reach: float) -> int:
         hits = np.flatnonzero(np.isclose(self.reaches, reach))
