@@ -41,18 +41,22 @@ GROUND_CLEARANCE = 0.2
 MAX_ABOVE = 1.0
 #: A box needs this many returns inside its footprint to be moved.
 MIN_INSIDE = 3
-#: A return further than this beyond the chain of its box's returns belongs to something else, metres.
+#: A return further than this beyond the chain of its box's returns belongs to something else, metres
+#: (on the points the teacher sees: cropped to its grid, thinned to ``max_points`` per frame).
 CHAIN_GAP = 0.25
+#: Boxes transformed at once (memory: ``BOX_CHUNK`` x points of a frame x 3 float64).
+BOX_CHUNK = 16
 
 
 @dataclass
 class ReturnExtremes:
     """Where the returns around M boxes reach, in each box's frame (metres).
 
-    ``reaches`` (R,) the window margins; ``lo``/``hi`` (M, R, 2) where the chains of returns end
-    along x and y in the window ``e + reach`` (module doc; ``+inf``/``-inf`` where the footprint
-    has none); ``top`` (M,) the highest z inside the footprint (``-inf`` where none); ``inside``
-    (M,) int64 returns inside the footprint.
+    ``reaches`` (R,) the window margins; ``lo``/``hi`` (M, R, 2) where the chains of body returns
+    end along x and y in the window ``e + reach`` (module doc; ``+inf``/``-inf`` where the footprint
+    has none); ``top`` (M,) the highest box-frame z (above the box centre) of the body returns inside
+    the footprint (``-inf`` where none; at most :data:`MAX_ABOVE` above the top); ``inside`` (M,)
+    int64 body returns inside the footprint.
     """
 
     reaches: tuple[float, ...]
@@ -72,6 +76,8 @@ class ReturnExtremes:
     def concat(cls, parts: list["ReturnExtremes"], reaches: Sequence[float]) -> "ReturnExtremes":
         if not parts:
             return cls.no_returns(0, reaches)
+        if any(not np.allclose(p.reaches, reaches) for p in parts):
+            raise ValueError(f"extremes of other windows than {tuple(reaches)} cannot be concatenated")
         return cls(tuple(reaches), *(np.concatenate([getattr(p, f) for p in parts]) for f in ("lo", "hi", "top", "inside")))
 
     def reach_index(self, reach: float) -> int:
@@ -96,40 +102,50 @@ def return_extremes(points: torch.Tensor, point_batch: torch.Tensor, boxes: torc
                     reaches: Sequence[float]) -> ReturnExtremes:
     """:class:`ReturnExtremes` of ``boxes`` (M, 7) in frame ``batch_index`` (M,) among ``points`` (P, >=3)
     of frames ``point_batch`` (P,), for each window margin of ``reaches`` (metres)."""
+    if points is None or point_batch is None:
+        raise ValueError("the return cover needs the LiDAR points of the batch; build samples with "
+                         "InputSpec.for_teacher(cfg) and teacher.local_points > 0")
     ext = ReturnExtremes.no_returns(boxes.shape[0], reaches)
-    lo, hi, top, inside = ext.lo, ext.hi, ext.top, ext.inside
     b = boxes.to(torch.float64)
-    half = b[:, 3:6] / 2
     for f in torch.unique(batch_index).tolist():
-        rows = torch.nonzero(batch_index == f).squeeze(1)
         idx = torch.nonzero(point_batch == f).squeeze(1)
         if idx.numel() == 0:
             continue
-        local = to_box_frame(points[idx].to(torch.float64), b[rows])  # (Mf, Pf, 3)
-        h = half[rows, None, :]
-        z = local[..., 2]
-        body = (z > -h[..., 2] + GROUND_CLEARANCE) & (z <= h[..., 2] + MAX_ABOVE)  # (Mf, Pf)
-        xy = local[..., :2].abs()
-        near = body & (xy <= h[..., :2] + max(reaches, default=0.0)).all(dim=-1)
-        cols = torch.nonzero(near.any(dim=0)).squeeze(1)  # the returns near any box of the frame
-        if cols.numel() == 0:
-            continue
-        local, xy, body, near = local[:, cols], xy[:, cols], body[:, cols], near[:, cols]
-        z = local[..., 2]
-        in_print = body & (xy <= h[..., :2]).all(dim=-1)
-        at = rows.numpy()
-        inside[at] = in_print.sum(dim=1).numpy()
-        top[at] = torch.where(in_print, z, -torch.inf).amax(dim=1).numpy()
-        for a in (0, 1):
-            across = xy[..., 1 - a] <= h[..., 1 - a]  # beside the box across this axis: not its face's
-            c = local[..., a]
-            start_hi = torch.where(in_print, c, -torch.inf).amax(dim=1)
-            start_lo = torch.where(in_print, c, torch.inf).amin(dim=1)
-            for j, rj in enumerate(reaches):
-                cand = near & across & (xy[..., a] <= h[..., a] + rj)
-                hi[at, j, a] = chain_end(torch.where(cand, c, -torch.inf), start_hi).numpy()
-                lo[at, j, a] = -chain_end(torch.where(cand, -c, -torch.inf), -start_lo).numpy()
+        pts = points[idx, :3].to(torch.float64)
+        rows = torch.nonzero(batch_index == f).squeeze(1)
+        for chunk in torch.split(rows, BOX_CHUNK):
+            _chunk_extremes(ext, pts, b, chunk, reaches)
     return ext
+
+
+def _chunk_extremes(ext: ReturnExtremes, pts: torch.Tensor, b: torch.Tensor, rows: torch.Tensor,
+                    reaches: Sequence[float]) -> None:
+    """Fill ``ext`` at ``rows`` from one frame's points ``pts`` (P, 3) and the boxes ``b[rows]``."""
+    lo, hi, top, inside = ext.lo, ext.hi, ext.top, ext.inside
+    local = to_box_frame(pts, b[rows])  # (Mc, P, 3)
+    h = b[rows, None, 3:6] / 2
+    z = local[..., 2]
+    body = (z > -h[..., 2] + GROUND_CLEARANCE) & (z <= h[..., 2] + MAX_ABOVE)  # (Mc, P)
+    xy = local[..., :2].abs()
+    near = body & (xy <= h[..., :2] + max(reaches, default=0.0)).all(dim=-1)
+    cols = torch.nonzero(near.any(dim=0)).squeeze(1)  # the returns near any of these boxes
+    if cols.numel() == 0:
+        return
+    local, xy, body, near = local[:, cols], xy[:, cols], body[:, cols], near[:, cols]
+    z = local[..., 2]
+    in_print = body & (xy <= h[..., :2]).all(dim=-1)
+    at = rows.numpy()
+    inside[at] = in_print.sum(dim=1).numpy()
+    top[at] = torch.where(in_print, z, -torch.inf).amax(dim=1).numpy()
+    for a in (0, 1):
+        across = xy[..., 1 - a] <= h[..., 1 - a]  # beside the box across this axis: not its face's
+        c = local[..., a]
+        start_hi = torch.where(in_print, c, -torch.inf).amax(dim=1)
+        start_lo = torch.where(in_print, c, torch.inf).amin(dim=1)
+        for j, rj in enumerate(reaches):
+            cand = near & across & (xy[..., a] <= h[..., a] + rj)
+            hi[at, j, a] = chain_end(torch.where(cand, c, -torch.inf), start_hi).numpy()
+            lo[at, j, a] = -chain_end(torch.where(cand, -c, -torch.inf), -start_lo).numpy()
 
 
 def cover_returns(boxes: np.ndarray, extremes: ReturnExtremes, margin: float, cap: float,

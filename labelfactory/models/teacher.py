@@ -556,7 +556,7 @@ class BEVTeacher(nn.Module):
             f = (pf > threshold) & self.flip_defined[q.labels].numpy()
             seen_as = long_side_first(q.boxes, out.swapped[rows])  # float64, as the stream saw them
             if covered is not None:  # unseen classes: their return cover first
-                seen_as[unseen] = covered[rows][unseen]
+                seen_as = covered[rows]
             fixed = long_side_first(apply_correction(seen_as, c, f, self.cfg.max_log_scale), out.swapped[rows], inverse=True)
             boxes = np.where(has[rows, None], fixed, q.boxes)
             p = np.where(has[rows, None], probs[rows], 0.0).astype(np.float32)
@@ -564,14 +564,18 @@ class BEVTeacher(nn.Module):
         return result
 
     def _covered(self, out: LocalOutput, batch: Batch, cal: TransferCalibration | None) -> np.ndarray | None:
-        """The local rows' boxes (M, 7) as the stream saw them, moved to cover their returns as
-        ``cal`` says (None when it says nothing is moved). Only unseen-class rows use them."""
+        """The local rows' boxes (M, 7) as the stream saw them, the unseen-class rows on the grid
+        moved to cover their returns as ``cal`` says (None when it says nothing is moved)."""
         if cal is None or (cal.cover_cap <= 0 and cal.top is None):
             return None
-        boxes = long_side_first(np.concatenate([q.boxes for q in _query_frames(batch)]), out.swapped)
-        reaches = (cal.cover_cap + cal.cover_margin,) if cal.cover_cap > 0 else ()
-        extremes = return_extremes(batch.points, batch.point_batch, torch.from_numpy(boxes), out.batch_index, reaches)
-        return cal.cover(boxes, extremes)
+        frames = _query_frames(batch)
+        boxes = long_side_first(np.concatenate([q.boxes for q in frames]), out.swapped)
+        rows = np.flatnonzero(self.unseen_mask[np.concatenate([q.labels for q in frames])].numpy() & out.has_cells.numpy())
+        reaches = (cal.reach,) if cal.cover_cap > 0 else ()
+        extremes = return_extremes(batch.points, batch.point_batch, torch.from_numpy(boxes[rows]),
+                                   out.batch_index[rows], reaches)
+        boxes[rows] = cal.cover(boxes[rows], extremes)
+        return boxes
 
 
 def _query_frames(batch: Batch) -> list[LocalQueries]:

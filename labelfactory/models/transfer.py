@@ -89,6 +89,11 @@ class TransferCalibration:
         """The top margin, None when the top is not raised."""
         return None if self.top_margin < 0 else self.top_margin
 
+    @property
+    def reach(self) -> float:
+        """The window margin (m) the shift needs the return extremes of (as in :data:`COVER_REACHES`)."""
+        return round(self.cover_cap + self.cover_margin, 6)
+
     def as_tensor(self) -> torch.Tensor:
         return torch.tensor([self.center, self.size, self.yaw, self.flip_threshold, self.cover_margin, self.cover_cap,
                              self.top_margin], dtype=torch.float64)

@@ -87,7 +87,7 @@ def test_extremes_match_brute_force(seed):
                 assert ext.hi[i, j, a] == pytest.approx(hi) and ext.lo[i, j, a] == pytest.approx(lo)
 
 
-def test_returns_beyond_a_face_shift_the_box_by_protrusion_plus_margin_up_to_the_cap():
+def test_returns_beyond_a_face_shift_the_box_by_protrusion_plus_margin_up_to_the_cap_per_axis():
     # The object's top reaches 0.12 m beyond the box's left face (y = +1.0); its right side is inside.
     pts = _patch(BOX, -1.8, 1.8, -0.88, 1.12, z=0.5, step=0.1)
     ext = _extremes(pts, BOX[None])
@@ -120,11 +120,35 @@ def test_returns_beyond_both_faces_cancel_and_sparse_boxes_stay():
 
 
 def test_ground_and_canopy_returns_never_move_a_box():
-    ground = _side(BOX, -2.5, 2.5, 1.2, z=-0.8 + GROUND_CLEARANCE / 2)  # on the road, beside the box
-    canopy = _side(BOX, -2.5, 2.5, 1.2, z=0.8 + MAX_ABOVE + 0.1)
-    body = _side(BOX, -1.8, 1.8, 0.0)
+    body = _patch(BOX, -1.8, 1.8, -0.9, 0.9, z=0.5)
+    ground = _side(BOX, -1.8, 1.8, 1.05, z=-0.8 + GROUND_CLEARANCE / 2)  # the road, one scan step past the face
+    canopy = np.r_[_side(BOX, -1.8, 1.8, 1.05, z=0.8 + MAX_ABOVE + 0.1), _patch(BOX, -1.0, 1.0, -0.5, 0.5, z=0.8 + MAX_ABOVE + 0.1)]
     ext = _extremes(np.r_[ground, canopy, body], BOX[None])
-    np.testing.assert_allclose(cover_returns(BOX[None], ext, 0.0, 0.5, None)[0], BOX, atol=1e-12)
+    np.testing.assert_allclose(cover_returns(BOX[None], ext, 0.0, 0.5, 0.0)[0], BOX, atol=1e-12)
+    lifted = _side(BOX, -1.8, 1.8, 1.05, z=0.0)  # the same line as a body return: it is covered
+    assert not np.allclose(cover_returns(BOX[None], _extremes(np.r_[body, lifted], BOX[None]), 0.0, 0.5, 0.0)[0], BOX)
+
+
+def test_the_cover_does_not_depend_on_which_side_is_called_length():
+    """Barriers and cones reach the cover described long side first (l, w exchanged, a quarter turn)."""
+    from labelfactory.models.teacher import long_side_first
+
+    pts = np.r_[_patch(BOX, -1.7, 2.1, -0.95, 1.1, z=0.3), _side(BOX, -1.0, 1.0, 0.0, z=0.95)]
+    swapped = long_side_first(BOX[None], np.array([True]))
+    a = cover_returns(BOX[None], _extremes(pts, BOX[None]), 0.05, 0.25, 0.0)
+    b = long_side_first(cover_returns(swapped, _extremes(pts, swapped), 0.05, 0.25, 0.0), np.array([True]), inverse=True)
+    assert not np.allclose(a, BOX[None])
+    np.testing.assert_allclose(b, a, atol=1e-9)
+
+
+def test_a_frame_without_points_leaves_its_boxes_alone():
+    pts = _patch(BOX, -1.7, 2.1, -0.95, 1.1, z=0.3)
+    boxes = np.stack([BOX, BOX])
+    ext = _extremes(pts, boxes, frames=[0, 1])  # every point is frame 0's
+    assert ext.inside[1] == 0 and ext.inside[0] >= MIN_INSIDE
+    moved = cover_returns(boxes, ext, 0.05, 0.25, 0.0)
+    assert not np.allclose(moved[0], BOX)
+    np.testing.assert_allclose(moved[1], BOX)
 
 
 def test_the_top_rises_to_the_highest_return_and_never_drops():
@@ -194,21 +218,40 @@ def test_calibration_leaves_the_cover_off_when_it_hurts_a_held_out_class():
     assert calibrate(both, 2.0, max_harm=10.0).cover_cap > 0  # the plain class-balanced optimum would take it
 
 
-def test_the_teacher_covers_unseen_boxes_only():
-    cfg = TeacherConfig.tiny(unseen_classes=("truck",))
+def test_the_teacher_covers_unseen_boxes_before_their_correction():
+    from labelfactory.models.teacher import apply_correction, long_side_first
+    from labelfactory.models.transfer import ensemble, scale_correction
+
+    cfg = TeacherConfig.tiny(unseen_classes=("truck", "barrier"))
     model = build_model(cfg, 0)
-    held = collate([sample(100, cfg, lambda gt, n: make_local_queries(gt[:2] + [0.3, 0.3, 0, 0, 0, 0, 0.0], ["truck", "car"]))])
-    none = TransferCalibration(0.0, 0.0, 0.0, 1.0)
-    model.set_transfer(none)
+
+    def queries(gt, names):
+        b = gt[:3] + [0.3, 0.3, 0, 0, 0, 0, 0.0]
+        b[1, 3:5] = [0.5, 2.5]  # a barrier described width first, as nuScenes does: swapped in the stream
+        return make_local_queries(b, ["truck", "barrier", "car"])
+
+    held = collate([sample(100, cfg, queries)])
+    model.set_transfer(TransferCalibration(0.5, 0.5, 0.0, 1.0))
     plain = model.refine(held)[0].boxes
-    cover = TransferCalibration(0.0, 0.0, 0.0, 1.0, cover_margin=0.05, cover_cap=0.5, top_margin=0.0)
-    model.set_transfer(cover)
-    assert model.transfer_calibration == cover
+    cal = TransferCalibration(0.5, 0.5, 0.0, 1.0, cover_margin=0.05, cover_cap=0.5, top_margin=0.0)
+    model.set_transfer(cal)
+    assert model.transfer_calibration == cal
     covered = model.refine(held)[0].boxes
+    model.eval()
+    with torch.no_grad():
+        out = model(held).local
+    assert out.swapped.tolist() == [False, True, False] and out.has_cells.all()
+    k, _ = ensemble(out.probe_correction.double().numpy(), torch.sigmoid(out.probe_flip_logit).double().numpy())
+    k = scale_correction(k[:2], 0.5, 0.5, 0.0)
     q = held.local[0]
-    ext = return_extremes(held.points, held.point_batch, torch.from_numpy(q.boxes[:1]), torch.zeros(1, dtype=torch.int64), (0.55,))
+    seen_as = long_side_first(q.boxes[:2], out.swapped[:2])
+    ext = return_extremes(held.points, held.point_batch, torch.from_numpy(seen_as), torch.zeros(2, dtype=torch.int64), (cal.reach,))
     assert ext.inside[0] >= MIN_INSIDE
-    np.testing.assert_allclose(covered[0], cover.cover(q.boxes[:1], ext)[0], atol=1e-9)  # truck: covered
+    no_flip = np.zeros(2, bool)
+    expected = long_side_first(apply_correction(cal.cover(seen_as, ext), k, no_flip, cfg.max_log_scale), out.swapped[:2], inverse=True)
+    np.testing.assert_allclose(covered[:2], expected, atol=1e-6)  # unseen: cover, then the correction
+    after = cal.cover(apply_correction(seen_as, k, no_flip, cfg.max_log_scale), ext)
+    assert not np.allclose(covered[0], after[0], atol=1e-6)  # (not the other way round)
     assert not np.allclose(covered[0], plain[0])
-    np.testing.assert_allclose(covered[1], plain[1])  # seen car: the teacher's own correction, no cover
-    assert cover.to_json()["top_margin"] == 0.0 and none.to_json()["top_margin"] is None
+    np.testing.assert_allclose(covered[2], plain[2])  # seen car: the teacher's own correction, no cover
+    assert cal.to_json()["top_margin"] == 0.0 and TransferCalibration().to_json()["top_margin"] is None
