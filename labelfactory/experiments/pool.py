@@ -213,12 +213,15 @@ def _markdown(rows: list[dict], paired: dict, all_classes: dict, transfer: dict 
 def _transfer_lines(t: dict) -> list[str]:
     """The teacher's leave-one-seen-class-out transfer calibration (``model.json``'s ``transfer``)."""
     flip = "never" if t["flip_threshold"] >= 1.0 else f"P(flip) > {t['flip_threshold']:g}"
-    cap, top = t.get("cover_cap", 0.0), t.get("top_margin")
-    shift = f"shift (margin {t['cover_margin']:g} m, cap {cap:g} m)" if cap > 0 else "no shift"
-    rise = "no rise" if top is None else f"top raised to the highest return + {top:g} m"
-    stages = ("gbs", "cover", "full", "calibrated") if "cover_cap" in t else ("gbs", "full", "calibrated")
-    lines = ["", f"Transfer calibration (leave one seen class out; training frames): unseen classes get the return "
-             f"cover ({shift}, {rise}), then centre x {t['center']:g}, size x {t['size']:g}, yaw residual x {t['yaw']:g}, "
+    if "cover_cap" in t:
+        cap, top = t["cover_cap"], t["top_margin"]
+        shift = f"shift (margin {t['cover_margin']:g} m, cap {cap:g} m)" if cap > 0 else "no shift"
+        rise = "no rise" if top is None else f"top raised to the highest return + {top:g} m"
+        cover, stages = f"the return cover ({shift}, {rise}), then ", ("gbs", "cover", "full", "calibrated")
+    else:  # a teacher from before the return cover
+        cover, stages = "", ("gbs", "full", "calibrated")
+    lines = ["", f"Transfer calibration (leave one seen class out; training frames): unseen classes get "
+             f"{cover}centre x {t['center']:g}, size x {t['size']:g}, yaw residual x {t['yaw']:g}, "
              f"flip {flip}. Each held-out seen class predicted by the probe that never saw it, "
              + " -> ".join({"gbs": "GBS", "cover": "cover", "full": "full correction", "calibrated": "calibrated"}[s]
                            for s in stages) + ":", "",
