@@ -32,6 +32,7 @@ from labelfactory.models.heatmap import (
     topk_peaks,
 )
 from labelfactory.models.hpd import HeatmapProposals, extract_proposals, hpd_loss
+from labelfactory.models.inference import eval_forward
 from labelfactory.models.losses import masked_l1
 
 
@@ -98,15 +99,6 @@ class CenterPointStudent(nn.Module):
 
     # ------------------------------------------------------------------ inference
 
-    @torch.no_grad()
-    def _eval_forward(self, batch: Batch) -> StudentOutput:
-        was_training = self.training
-        self.eval()
-        try:
-            return self(batch)
-        finally:
-            self.train(was_training)
-
     def decode(self, out: StudentOutput, score_threshold: float | None = None) -> list[Detections]:
         """Peaks -> boxes, then class-aware rotated BEV NMS, at most ``max_detections`` per frame."""
         cfg = self.cfg
@@ -134,10 +126,10 @@ class CenterPointStudent(nn.Module):
 
     def detect(self, batch: Batch, score_threshold: float | None = None) -> list[Detections]:
         """Detections of every frame (boxes, scores, labels, class probabilities, velocity or NaN)."""
-        return self.decode(self._eval_forward(batch), score_threshold)
+        return self.decode(eval_forward(self, batch), score_threshold)
 
     def heatmap_proposals(self, batch: Batch, k: int | None = None) -> list[HeatmapProposals]:
         """Top-``k`` heatmap proposals of every frame (e.g. to inspect HPD)."""
-        out = self._eval_forward(batch)
+        out = eval_forward(self, batch)
         return [p.detach() for p in extract_proposals(torch.sigmoid(out.heatmap_logits), self.grid, k or self.cfg.hpd.k,
                                                       self.cfg.hpd.peak_kernel)]

@@ -51,16 +51,17 @@ from labelfactory.models.assign import MatchWeights, hungarian_assign, matching_
 from labelfactory.models.batch import Batch, LocalQueries
 from labelfactory.models.box_points import BoxPointEncoder, gather_box_points
 from labelfactory.models.config import TeacherConfig
+from labelfactory.models.cover import return_extremes
 from labelfactory.models.decoder import QueryDecoder, prediction_head
 from labelfactory.models.detections import Detections, RefinedBoxes
 from labelfactory.models.encoders import BEVUNet, ImageEncoder, conv_block, lidar_occupancy
 from labelfactory.models.heatmap import PRIOR_BIAS, Peaks, build_center_targets, gather_cells, heatmap_focal_loss, topk_peaks
 from labelfactory.models.hpd import HeatmapProposals, extract_proposals
+from labelfactory.models.inference import eval_forward
 from labelfactory.models.lifting import lift_heights, lift_to_bev
 from labelfactory.models.losses import masked_l1, masked_smooth_l1, sigmoid_focal_loss
 from labelfactory.models.posenc import sinusoidal_2d
 from labelfactory.models.rasterize import box_cells, box_max_pool
-from labelfactory.models.cover import return_extremes
 from labelfactory.models.transfer import COVER_REACHES, OutOfFold, TransferCalibration, TransferProbes, ensemble, scale_correction
 
 #: Global box code: centre offset in cells from the query's cell centre, z (m), log sizes, yaw sin/cos.
@@ -436,7 +437,7 @@ class BEVTeacher(nn.Module):
         """One frozen forward pass: per frame, the refined local boxes (None without local queries), the
         global detections (score = sigmoid(class logit) x heatmap peak score, at the query's class,
         kept when >= ``score_threshold``) and the top-``num_proposals`` heatmap proposals for HPD."""
-        out = self._frozen_forward(batch)
+        out = eval_forward(self, batch)
         thr = self.cfg.score_threshold if score_threshold is None else score_threshold
         k = self.cfg.num_queries if num_proposals is None else num_proposals
         proposals = extract_proposals(torch.sigmoid(out.heatmap_logits), self.grid, k, self.cfg.peak_kernel)
@@ -477,7 +478,7 @@ class BEVTeacher(nn.Module):
         empty = OutOfFold.concat([])
         if self.transfer_probes is None:
             return empty
-        out = self._frozen_forward(batch).local
+        out = eval_forward(self, batch).local
         if out is None:
             return empty
         frames = _query_frames(batch)
@@ -489,20 +490,11 @@ class BEVTeacher(nn.Module):
         j = (labels[r, None] == held[None, :]).to(torch.int64).argmax(dim=1)  # the probe that held it out
         rows = r.numpy()
         targets = self._targets_long_side_first(frames)[rows]
-        boxes = long_side_first(np.concatenate([q.boxes for q in frames]), out.swapped)[rows]
+        boxes = self._stream_boxes(out, batch, None)[rows]
         extremes = return_extremes(batch.points, batch.point_batch, torch.from_numpy(boxes), out.batch_index[r], COVER_REACHES)
         return OutOfFold(labels[r].numpy().astype(np.int64), boxes, targets.astype(np.float64),
                          out.probe_correction[j, r].double().numpy(), torch.sigmoid(out.probe_flip_logit[j, r]).double().numpy(),
                          extremes)
-
-    def _frozen_forward(self, batch: Batch) -> TeacherOutput:
-        """``self(batch)`` in eval mode, the caller's mode restored."""
-        was_training = self.training
-        self.eval()
-        try:
-            return self(batch)
-        finally:
-            self.train(was_training)
 
     def refine(self, batch: Batch) -> list[RefinedBoxes | None]:
         """Locally refined GBS boxes of every frame (row-aligned with ``batch.local``)."""
@@ -539,7 +531,7 @@ class BEVTeacher(nn.Module):
         has = out.has_cells.numpy()
         bidx = out.batch_index.numpy()
         cal = self.transfer_calibration if self.transfer_probes is not None else None
-        covered = self._covered(out, batch, cal)
+        stream_boxes = self._stream_boxes(out, batch, cal)
         for b, q in enumerate(batch.local):
             if q is None or len(q) == 0:
                 continue
@@ -554,22 +546,19 @@ class BEVTeacher(nn.Module):
                 threshold[unseen] = cal.flip_threshold
             c[~self.yaw_defined[q.labels].numpy(), 6:8] = (0.0, 1.0)  # no heading: keep the GBS yaw
             f = (pf > threshold) & self.flip_defined[q.labels].numpy()
-            seen_as = long_side_first(q.boxes, out.swapped[rows])  # float64, as the stream saw them
-            if covered is not None:  # unseen classes: their return cover first
-                seen_as = covered[rows]
-            fixed = long_side_first(apply_correction(seen_as, c, f, self.cfg.max_log_scale), out.swapped[rows], inverse=True)
+            fixed = long_side_first(apply_correction(stream_boxes[rows], c, f, self.cfg.max_log_scale), out.swapped[rows], inverse=True)
             boxes = np.where(has[rows, None], fixed, q.boxes)
             p = np.where(has[rows, None], probs[rows], 0.0).astype(np.float32)
             result[b] = RefinedBoxes(boxes, p[np.arange(rows.size), q.labels], q.labels.copy(), p, has[rows].copy())
         return result
 
-    def _covered(self, out: LocalOutput, batch: Batch, cal: TransferCalibration | None) -> np.ndarray | None:
-        """The local rows' boxes (M, 7) as the stream saw them, the unseen-class rows on the grid
-        moved to cover their returns as ``cal`` says (None when it says nothing is moved)."""
-        if cal is None or (cal.cover_cap <= 0 and cal.top is None):
-            return None
+    def _stream_boxes(self, out: LocalOutput, batch: Batch, cal: TransferCalibration | None) -> np.ndarray:
+        """The local rows' query boxes (M, 7) float64 as the stream saw them (:func:`long_side_first`),
+        the unseen-class rows on the grid moved to cover their returns as ``cal`` says."""
         frames = _query_frames(batch)
         boxes = long_side_first(np.concatenate([q.boxes for q in frames]), out.swapped)
+        if cal is None or (cal.cover_cap <= 0 and cal.top is None):
+            return boxes
         rows = np.flatnonzero(self.unseen_mask[np.concatenate([q.labels for q in frames])].numpy() & out.has_cells.numpy())
         reaches = (cal.reach,) if cal.cover_cap > 0 else ()
         extremes = return_extremes(batch.points, batch.point_batch, torch.from_numpy(boxes[rows]),
