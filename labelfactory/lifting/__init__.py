@@ -8,8 +8,8 @@
 
 Modules: :mod:`.frustum` (camera geometry), :mod:`.ground`, :mod:`.scoring` (evidence terms),
 :mod:`.evidence` (a camera's detections' returns), :mod:`.objective` (the default preset's
-batched objective), :mod:`.gbs_fnp`, :mod:`.gbs_default`, :mod:`.merge`, :mod:`.discovery`,
-:mod:`.config`.
+batched objective), :mod:`.gbs_fnp`, :mod:`.gbs_default` (its knobs: :mod:`.search_params`),
+:mod:`.merge`, :mod:`.discovery`, :mod:`.config`.
 """
 
 from labelfactory.lifting.config import DiscoveryConfig, GBSConfig

@@ -14,7 +14,7 @@ knob                   ``default`` (ours)              ``fnp`` (Find n' Propagat
 
 A knob given explicitly always wins over the preset's value. The presets' search knobs live in
 the sub-sections ``fnp`` (:class:`~labelfactory.lifting.gbs_fnp.FnPParams`), ``search``
-(:class:`~labelfactory.lifting.gbs_default.SearchParams`) and ``ground``
+(:class:`~labelfactory.lifting.search_params.SearchParams`) and ``ground``
 (:class:`~labelfactory.lifting.ground.GroundParams`).
 """
 
@@ -26,7 +26,7 @@ from pydantic import Field, model_validator
 
 from labelfactory.classes import COMMON_SIZE_PRIORS, NUSCENES_MEAN_SIZES
 from labelfactory.config import Section
-from labelfactory.lifting.gbs_default import SearchParams
+from labelfactory.lifting.search_params import SearchParams
 from labelfactory.lifting.gbs_fnp import FnPParams
 from labelfactory.lifting.ground import GroundParams
 

@@ -21,15 +21,12 @@ of returns inside the boxes, not with (detections x returns).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from labelfactory.data.frame import Camera
 from labelfactory.lifting.frustum import CameraView
-
-if TYPE_CHECKING:
-    from labelfactory.lifting.gbs_default import SearchParams
+from labelfactory.lifting.search_params import SearchParams
 
 
 @dataclass
@@ -144,7 +141,7 @@ def thin(xyz: np.ndarray, group: np.ndarray, voxel: float, limit: int) -> np.nda
     return first[keep]
 
 
-def depth_cluster_ids(depth: np.ndarray, group: np.ndarray, params: "SearchParams") -> tuple[np.ndarray, np.ndarray]:
+def depth_cluster_ids(depth: np.ndarray, group: np.ndarray, params: SearchParams) -> tuple[np.ndarray, np.ndarray]:
     """1D depth clusters within each group: ``depth`` (K,), ``group`` (K,) -> ``cluster`` (K,)
     ids (consecutive, nearest first within a group) and ``order`` (K,), the rows sorted by
     (group, depth). A cluster ends where consecutive sorted depths differ by more than
@@ -158,7 +155,7 @@ def depth_cluster_ids(depth: np.ndarray, group: np.ndarray, params: "SearchParam
 
 
 def gather_camera(view: CameraView, rects: np.ndarray, priors: np.ndarray, height: np.ndarray,
-                  params: "SearchParams") -> list[Evidence]:
+                  params: SearchParams) -> list[Evidence]:
     """Evidence of every detection of one camera. ``rects`` (N, 4) pixels, ``priors`` (N, 3)
     size priors (l, w, h) metres, ``height`` (Q,) height above ground of every return of ``view``.
     Returns N :class:`Evidence` (see the module docstring for the rules)."""

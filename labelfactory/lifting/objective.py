@@ -18,7 +18,7 @@ rectangles, for ranking exploratory moves.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Iterator
+from typing import Iterator
 
 import numpy as np
 
@@ -26,9 +26,7 @@ from labelfactory.geometry.iou import rect_iou
 from labelfactory.lifting.evidence import Evidence
 from labelfactory.lifting.ground import GroundModel
 from labelfactory.lifting.scoring import CameraStack, projected_rects_multi, visibility_gain_xyz
-
-if TYPE_CHECKING:
-    from labelfactory.lifting.gbs_default import SearchParams
+from labelfactory.lifting.search_params import SearchParams
 
 #: candidate-return pairs per scoring chunk and candidate views per projection block: small
 #: enough that the temporaries stay in cache (larger blocks are slower, not faster).
@@ -109,7 +107,7 @@ class PointSets:
 class Objective:
     """Vectorised objective ``J`` (module docstring) of candidate boxes owned by ``evidences``."""
 
-    def __init__(self, evidences: list[Evidence], ground: GroundModel, params: "SearchParams"):
+    def __init__(self, evidences: list[Evidence], ground: GroundModel, params: SearchParams):
         self.evs, self.ground, self.p = evidences, ground, params
         n = len(evidences)
         self.priors = np.stack([ev.prior for ev in evidences]).reshape(n, 3)

@@ -7,7 +7,7 @@ import numpy as np
 
 from labelfactory.lifting.evidence import depth_cluster_ids, gather_camera, rect_members, thin
 from labelfactory.lifting.frustum import camera_view
-from labelfactory.lifting.gbs_default import SearchParams
+from labelfactory.lifting.search_params import SearchParams
 from labelfactory.lifting.ground import flat_ground
 from tests.lifting.scene import GROUND_Z, box_on_ground, rect_of, simulate_lidar
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from labelfactory.geometry.boxes import count_points_in_boxes
 from labelfactory.lifting.evidence import Evidence, View
-from labelfactory.lifting.gbs_default import SearchParams
+from labelfactory.lifting.search_params import SearchParams
 from labelfactory.lifting.ground import flat_ground
 from labelfactory.lifting.lift import count_points_in_boxes_grid
 from labelfactory.lifting.objective import PAIR_BUDGET, Objective, PointSets
