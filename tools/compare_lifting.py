@@ -91,7 +91,7 @@ def score(args: argparse.Namespace, run_dir: Path, method: str):
     """The proposal report of ``method``'s stage in ``run_dir``."""
     from labelfactory.classes import get_split
     from labelfactory.data.rows import gt_table
-    from labelfactory.eval.config import CVPR_2019_CLASS_RANGE
+    from labelfactory.eval.constants import CVPR_2019_CLASS_RANGE
     from labelfactory.report import proposal_report
     from labelfactory.report.run import detector_name
     from labelfactory.store.shards import read_stage

@@ -18,8 +18,8 @@ Lower level (proposal-quality reports, IoU matching)::
 Modules: :mod:`.boxes` (``EvalBoxes``), :mod:`.matching` (greedy matching, distances),
 :mod:`.nuscenes` (accumulate / calc_ap / calc_tp / evaluate), :mod:`.filter` (class range,
 num_pts, bike racks), :mod:`.tables` (Markdown tables), :mod:`.export` (nuScenes submission
-JSON, KITTI labels), :mod:`.config` (constants, ``DetectionConfig``), :mod:`.reference` (the
-per-box devkit loop, for cross-checks).
+JSON, KITTI labels), :mod:`.constants` (the devkit's constants), :mod:`.config`
+(``DetectionConfig``), :mod:`.reference` (the per-box devkit loop, for cross-checks).
 """
 
 from labelfactory.eval.boxes import EvalBoxes
@@ -38,13 +38,13 @@ from labelfactory.eval.kitti_labels import (
     read_kitti_labels,
     write_kitti_labels,
 )
-from labelfactory.eval.config import (
+from labelfactory.eval.config import DetectionConfig
+from labelfactory.eval.constants import (
     ATTRIBUTE_NAMES,
     CVPR_2019_CLASS_RANGE,
     TP_EXCLUSIONS,
     TP_METRIC_NAMES,
     TP_METRICS,
-    DetectionConfig,
 )
 from labelfactory.eval.filter import (
     bike_rack_mask,

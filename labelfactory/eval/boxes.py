@@ -12,7 +12,7 @@ field               shape      meaning
 ``size``            (N, 3)     **(w, l, h)** metres, devkit order (``l`` along the heading)
 ``yaw``             (N,)       heading about +z, radians (devkit ``quaternion_yaw``)
 ``velocity``        (N, 2)     (vx, vy) m/s in the evaluation frame; NaN = unknown
-``attribute``       (N,) str   one of :data:`~labelfactory.eval.config.ATTRIBUTE_NAMES` or ''
+``attribute``       (N,) str   one of :data:`~labelfactory.eval.constants.ATTRIBUTE_NAMES` or ''
 ``score``           (N,)       detection score; -1 for GT
 ``num_pts``         (N,) int   LiDAR + radar points in a GT box; -1 for predictions
 ``ego_translation`` (N, 3)     box centre minus the ego position, metres (class-range filter)
@@ -32,7 +32,7 @@ import numpy as np
 
 from labelfactory.classes import CLASSES
 from labelfactory.errors import DataError, UnknownClassError
-from labelfactory.eval.config import ATTRIBUTE_NAMES
+from labelfactory.eval.constants import ATTRIBUTE_NAMES
 from labelfactory.eval.rotation import quaternion_yaw
 from labelfactory.geometry.boxes import as_boxes
 

@@ -18,7 +18,7 @@ import numpy as np
 from labelfactory.classes import CLASSES
 from labelfactory.errors import ConfigError, DataError
 from labelfactory.eval.boxes import EvalBoxes
-from labelfactory.eval.config import CVPR_2019_CLASS_RANGE
+from labelfactory.eval.constants import CVPR_2019_CLASS_RANGE
 from labelfactory.geometry.boxes import as_boxes, points_in_boxes
 
 #: Classes removed when their centre is inside a bicycle rack.

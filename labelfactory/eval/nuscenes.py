@@ -27,12 +27,8 @@ import numpy as np
 from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS, Split, check_class
 from labelfactory.errors import DataError
 from labelfactory.eval.boxes import EvalBoxes
-from labelfactory.eval.config import (
-    RECALL_POINTS,
-    TP_EXCLUSIONS,
-    TP_METRICS,
-    DetectionConfig,
-)
+from labelfactory.eval.config import DetectionConfig
+from labelfactory.eval.constants import RECALL_POINTS, TP_EXCLUSIONS, TP_METRICS
 from labelfactory.eval.matching import (
     DistanceFunction,
     Matching,
@@ -245,7 +241,7 @@ class DetectionMetrics:
     """Per-class APs and TP errors with the devkit's summaries (``DetectionMetrics``).
 
     ``label_aps[class][dist_th]``: AP; ``label_tp_errors[class][metric]``: TP error (NaN where
-    :data:`~labelfactory.eval.config.TP_EXCLUSIONS` excludes it); ``metric_data[(class,
+    :data:`~labelfactory.eval.constants.TP_EXCLUSIONS` excludes it); ``metric_data[(class,
     dist_th)]``: the curves. Means run over ``classes`` (all 10 for the official numbers).
     """
 

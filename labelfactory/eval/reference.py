@@ -16,7 +16,7 @@ import numpy as np
 
 from labelfactory.classes import HALF_TURN_SYMMETRIC
 from labelfactory.eval.boxes import EvalBoxes
-from labelfactory.eval.config import RECALL_POINTS
+from labelfactory.eval.constants import RECALL_POINTS
 from labelfactory.eval.nuscenes import MetricData, angle_diff, cummean
 
 

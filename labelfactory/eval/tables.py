@@ -14,7 +14,7 @@ import math
 from typing import Mapping, Sequence
 
 from labelfactory.classes import Split
-from labelfactory.eval.config import TP_METRIC_NAMES, TP_METRICS
+from labelfactory.eval.constants import TP_METRIC_NAMES, TP_METRICS
 from labelfactory.eval.nuscenes import DetectionMetrics
 
 _SHORT_CLASS = {

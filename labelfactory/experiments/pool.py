@@ -31,7 +31,7 @@ import pyarrow.compute as pc
 from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS, Split
 from labelfactory.data.rows import frame_from_row, gt_table
 from labelfactory.errors import StageError
-from labelfactory.eval.config import CVPR_2019_CLASS_RANGE
+from labelfactory.eval.constants import CVPR_2019_CLASS_RANGE
 from labelfactory.eval.nuscenes import angle_diff, box_errors, mean_error
 from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.report import proposal_report

@@ -13,7 +13,7 @@ import pyarrow.compute as pc
 
 from labelfactory.data.rows import frame_from_row, gt_table
 from labelfactory.errors import StageError
-from labelfactory.eval.config import CVPR_2019_CLASS_RANGE
+from labelfactory.eval.constants import CVPR_2019_CLASS_RANGE
 from labelfactory.store.shards import read_stage
 
 
