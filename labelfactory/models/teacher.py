@@ -58,7 +58,7 @@ from labelfactory.models.encoders import BEVUNet, ImageEncoder, conv_block, lida
 from labelfactory.models.heatmap import PRIOR_BIAS, Peaks, build_center_targets, gather_cells, heatmap_focal_loss, topk_peaks
 from labelfactory.models.hpd import HeatmapProposals, extract_proposals
 from labelfactory.models.inference import eval_forward
-from labelfactory.models.lifting import lift_heights, lift_to_bev
+from labelfactory.models.view_transform import lift_heights, lift_to_bev
 from labelfactory.models.losses import masked_l1, masked_smooth_l1, sigmoid_focal_loss
 from labelfactory.models.posenc import sinusoidal_2d
 from labelfactory.models.rasterize import box_cells, box_max_pool

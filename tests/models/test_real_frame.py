@@ -9,7 +9,7 @@ import torch
 from labelfactory.data.adapters import DatasetConfig, make_adapter
 from labelfactory.models import InputSpec, StudentConfig, TeacherConfig, build_model, collate, make_sample
 from labelfactory.models.grid import BEVGrid
-from labelfactory.models.lifting import project_to_cameras
+from labelfactory.models.view_transform import project_to_cameras
 from tests.data.data_fixture_paths import NUSCENES_DEMO
 
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from labelfactory.models.grid import BEVGrid
-from labelfactory.models.lifting import lift_heights, lift_to_bev, project_to_cameras
+from labelfactory.models.view_transform import lift_heights, lift_to_bev, project_to_cameras
 from tests.models.toy import look_at_lidar2cam
 
 GRID = BEVGrid.tiny()  # cell centres at -12.4, -11.6, ..., 12.4
@@ -83,7 +83,7 @@ def test_projection_validity_and_heights():
 
 
 def test_bilinear_gather_equals_grid_sample():
-    from labelfactory.models.lifting import bilinear_gather
+    from labelfactory.models.view_transform import bilinear_gather
 
     torch.manual_seed(0)
     feats = torch.randn(3, 4, 5, 7, dtype=torch.float64)
