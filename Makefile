@@ -1,5 +1,5 @@
-# labelfactory — make targets per stage. The CLI owns freshness (content hashes); make only
-# triggers: each stage target writes runs/<name>/<stage>/_SUCCESS through the CLI.
+# labelfactory — make targets. The CLI owns the DAG and freshness (content hashes); make only
+# triggers it: a stage target is `labelfactory run --until <stage>` on CONFIG into RUN.
 SHELL := /bin/bash
 .DELETE_ON_ERROR:
 .DEFAULT_GOAL := help
@@ -12,12 +12,16 @@ RUN     ?= runs/demo
 ARGS    ?=
 LFRUN    = $(LF) $(1) --config $(CONFIG) --set 'run.dir="$(RUN)"' $(ARGS)
 STAMP   := $(VENV)/.installed
+STAGES  := $(filter-out __init__,$(basename $(notdir $(wildcard stages/[a-z]*.py))))  # stage modules
 
-.PHONY: help setup demo test bench clean status viz report eval pool ablation lifting real-lifting \
-        ingest detect2d gbs discovery match teacher refine teacher_heatmaps fuse student predict
+.PHONY: help setup demo test bench clean status viz report eval pool ablation lifting real-lifting $(STAGES)
 
 help:  ## list targets
-	@grep -E '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
+	@grep -E '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-16s %s\n", $$1, $$2}'
+	@echo "stage targets (labelfactory run --until STAGE, on CONFIG into RUN):"
+	@if test -x $(PY); then $(PY) -c 'from labelfactory.stages import all_stages; \
+	  [print(f"  {n:<16} {s.description}") for n, s in all_stages().items()]'; \
+	else echo "  $(STAGES)  (descriptions after make setup)"; fi
 
 setup: $(STAMP)  ## create .venv, install system libs open3d needs, pip install -e .[test]
 
@@ -46,41 +50,12 @@ demo: $(STAMP)  ## synthetic dataset -> every stage -> reports and an eval table
 status: $(STAMP)  ## per-stage shard status of RUN
 	$(call LFRUN,status)
 
-# ---- one target per stage, with sentinels ----------------------------------------------
-$(RUN)/ingest/_SUCCESS: $(CONFIG) $(STAMP)
-	$(call LFRUN,ingest)
-$(RUN)/detect2d/_SUCCESS: $(RUN)/ingest/_SUCCESS
-	$(call LFRUN,detect2d)
-$(RUN)/gbs/_SUCCESS: $(RUN)/detect2d/_SUCCESS
-	$(call LFRUN,gbs)
-$(RUN)/discovery/_SUCCESS: $(RUN)/detect2d/_SUCCESS
-	$(call LFRUN,discovery)
-$(RUN)/match/_SUCCESS: $(RUN)/gbs/_SUCCESS
-	$(call LFRUN,match)
-$(RUN)/teacher/_SUCCESS: $(RUN)/match/_SUCCESS
-	$(call LFRUN,teacher)
-$(RUN)/refine/_SUCCESS: $(RUN)/teacher/_SUCCESS
-	$(call LFRUN,refine)
-$(RUN)/teacher_heatmaps/_SUCCESS: $(RUN)/teacher/_SUCCESS
-	$(call LFRUN,teacher_heatmaps)
-$(RUN)/fuse/_SUCCESS: $(RUN)/refine/_SUCCESS
-	$(call LFRUN,fuse)
-$(RUN)/student/_SUCCESS: $(RUN)/fuse/_SUCCESS $(RUN)/teacher_heatmaps/_SUCCESS
-	$(call LFRUN,student)
-$(RUN)/predict/_SUCCESS: $(RUN)/student/_SUCCESS
-	$(call LFRUN,predict)
+# ---- one target per registered stage: `make <stage>` = `labelfactory run --until <stage>` ------
+# The CLI owns the DAG and the freshness of every shard; make restates neither. A stage module
+# under stages/ is a target as soon as it exists (`make help` lists them with their descriptions).
 
-ingest: $(RUN)/ingest/_SUCCESS  ## frame index from the dataset
-detect2d: $(RUN)/detect2d/_SUCCESS  ## 2D open-vocabulary detections
-gbs: $(RUN)/gbs/_SUCCESS  ## Greedy Box Seeker 3D proposals
-discovery: $(RUN)/discovery/_SUCCESS  ## class-agnostic multi-scale discovery
-match: $(RUN)/match/_SUCCESS  ## Hungarian matching of seen GT to detections
-teacher: $(RUN)/teacher/_SUCCESS  ## train the BEV teacher (fit stage)
-refine: $(RUN)/refine/_SUCCESS  ## teacher-refined (local) and global unseen proposals
-teacher_heatmaps: $(RUN)/teacher_heatmaps/_SUCCESS  ## teacher heatmap proposals for distillation
-fuse: $(RUN)/fuse/_SUCCESS  ## the label pool (class-agnostic NMS over three sources)
-student: $(RUN)/student/_SUCCESS  ## train the LiDAR-only student (fit stage)
-predict: $(RUN)/predict/_SUCCESS  ## student predictions on every frame
+$(STAGES): $(STAMP)
+	$(call LFRUN,run --until $@)
 
 report: gbs  ## proposal-quality report of RUN's gbs stage
 	$(call LFRUN,report proposals --stage gbs)
