@@ -18,7 +18,7 @@ all of them alike) and the best of ``--repeat`` rounds is reported, with its rat
 and to the vectorised FnP of the same run. Targets (issue): ``fnp`` at least 20x the loop and 500
 detections/s; ``default`` about GBS speed (0.06 s per frame, ~2x ``fnp``).
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/gbs.py [--data /work/shared/data/real] [--repeat 7]
+    OMP_NUM_THREADS=1 .venv/bin/python bench/gbs.py [--data DIR] [--repeat 7]
 """
 
 from __future__ import annotations
@@ -41,7 +41,8 @@ from labelfactory.lifting.gbs_fnp import lift_camera  # noqa: E402
 from labelfactory.lifting.lift import DetectionRows  # noqa: E402
 from labelfactory.schemas import DETECTIONS_2D  # noqa: E402
 
-DEFAULT_DATA = Path("/work/shared/data/real")
+#: The real frames shared next to the checkout (``<repo>/../shared/data/real``); ``--data`` overrides it.
+DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 
 
 def fnp_frame(points: np.ndarray, cameras, dets: pa.Table, cfg: GBSConfig, loop: bool) -> int:
@@ -77,6 +78,9 @@ def main() -> int:
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder holding nuscenes_demo/")
     parser.add_argument("--repeat", type=int, default=7)
     args = parser.parse_args()
+    if not (args.data / "nuscenes_demo").is_dir():
+        parser.error(f"{args.data} holds no nuscenes_demo/: pass --data DIR, the folder holding nuscenes_demo/ "
+                     "(tests/fixtures/real is a smaller copy: no SAM3, two KITTI frames)")
 
     adapter = make_adapter(DatasetConfig(kind="nuscenes-info", root=str(args.data / "nuscenes_demo")))
     fid = adapter.list_frames()[0]

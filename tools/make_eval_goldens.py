@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Regenerate ``tests/eval/goldens/*.json`` with the real nuscenes-devkit 1.2.0.
 
-    python3 tools/make_eval_goldens.py [--venv /tmp/devkit-venv] [--out tests/eval/goldens]
+    python3 tools/make_eval_goldens.py [--venv build/devkit-venv] [--out tests/eval/goldens]
 
 The devkit pins ``numpy<2``, so it cannot live in the project environment. This script creates a
 throwaway virtual environment (``python3 -m venv`` + ``pip install nuscenes-devkit==1.2.0``) when
@@ -59,7 +59,7 @@ def ensure_venv(venv: Path) -> Path:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--venv", type=Path, default=Path("/tmp/devkit-venv"))
+    parser.add_argument("--venv", type=Path, default=REPO / "build" / "devkit-venv")  # build/ is git-ignored
     parser.add_argument("--out", type=Path, default=REPO / "tests" / "eval" / "goldens")
     parser.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()

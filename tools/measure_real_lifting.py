@@ -15,7 +15,7 @@ heading points backwards (the front / back choice, which the lifting makes from 
 forward direction only); ``t/frame`` wall time of one lifting call (ground estimation
 included), best of ``--repeat``, one core.
 
-    OMP_NUM_THREADS=1 .venv/bin/python tools/measure_real_lifting.py [--data /work/shared/data/real]
+    OMP_NUM_THREADS=1 .venv/bin/python tools/measure_real_lifting.py [--data DIR]
 """
 
 from __future__ import annotations
@@ -36,7 +36,8 @@ from labelfactory.lifting import DiscoveryConfig, GBSConfig, discover_frame, lif
 from labelfactory.schemas import DETECTIONS_2D
 
 THRESHOLDS = (0.5, 1.0, 2.0, 4.0)
-DEFAULT_DATA = Path("/work/shared/data/real")
+#: The real frames shared next to the checkout (``<repo>/../shared/data/real``); ``--data`` overrides it.
+DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 
 
 def detections_table(frame_id: str, dets: list[dict]) -> pa.Table:
@@ -142,6 +143,9 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder holding nuscenes_demo/ and kitti/")
     parser.add_argument("--repeat", type=int, default=3, help="timing: best of this many runs")
     args = parser.parse_args()
+    if not (args.data / "nuscenes_demo").is_dir():
+        parser.error(f"{args.data} holds no nuscenes_demo/: pass --data DIR, the folder holding nuscenes_demo/ and kitti/ "
+                     "(tests/fixtures/real is a smaller copy: no SAM3, two KITTI frames)")
 
     settings: list[tuple[str, Frame, pa.Table]] = []
     nus = make_adapter(DatasetConfig(kind="nuscenes-info", root=str(args.data / "nuscenes_demo")))
