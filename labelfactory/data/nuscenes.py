@@ -34,7 +34,8 @@ from labelfactory.data.adapters import (
     select_cameras,
 )
 from labelfactory.data.frame import Camera, Frame, GTBoxes
-from labelfactory.data.transforms import invert_pose, pose_matrix, quaternion_to_matrix, yaw_of
+from labelfactory.geometry.poses import invert_pose, pose_matrix
+from labelfactory.geometry.rotations import quaternion_to_matrix, yaw_of
 from labelfactory.errors import DataError, UnknownClassError
 from labelfactory.geometry.boxes import normalize_yaw
 

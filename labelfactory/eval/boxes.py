@@ -33,8 +33,8 @@ import numpy as np
 from labelfactory.classes import CLASSES
 from labelfactory.errors import DataError, UnknownClassError
 from labelfactory.eval.constants import ATTRIBUTE_NAMES
-from labelfactory.eval.rotation import quaternion_yaw
 from labelfactory.geometry.boxes import as_boxes
+from labelfactory.geometry.rotations import quaternion_yaw
 
 _ARRAY_FIELDS = (
     "sample",
@@ -272,7 +272,7 @@ class EvalBoxes:
 
     def to_records(self) -> list[dict]:
         """Devkit-style dicts (rotation as a yaw quaternion), the inverse of :meth:`from_records`."""
-        from labelfactory.eval.rotation import yaw_to_quaternion
+        from labelfactory.geometry.rotations import yaw_to_quaternion
 
         rot = yaw_to_quaternion(self.yaw)
         return [

@@ -35,8 +35,8 @@ from labelfactory.eval.kitti_labels import (  # noqa: F401  (re-exported)
     read_kitti_labels,
     write_kitti_labels,
 )
-from labelfactory.eval.rotation import matrix_to_quaternion, quaternion_to_matrix
 from labelfactory.geometry.boxes import as_boxes, normalize_yaw, rotation_z
+from labelfactory.geometry.rotations import matrix_to_quaternion, quaternion_to_matrix
 
 #: ``meta`` block of a LiDAR-only submission.
 LIDAR_ONLY_META: Mapping[str, bool] = {

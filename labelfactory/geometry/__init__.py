@@ -1,7 +1,10 @@
 """labelfactory.geometry: the box convention and vectorised geometry on it.
 
 * :mod:`~labelfactory.geometry.boxes`: the ``(x, y, z, l, w, h, yaw)`` convention, corners,
-  rotations, points-in-boxes, rigid transforms.
+  rotations about +z, points-in-boxes, rigid transforms of points and boxes.
+* :mod:`~labelfactory.geometry.rotations`: quaternions ``(w, x, y, z)``, rotation matrices, yaw
+  (the devkit-exact ``quaternion_yaw``).
+* :mod:`~labelfactory.geometry.poses`: 4x4 rigid poses from translation + quaternion, inverse.
 * :mod:`~labelfactory.geometry.projection`: lidar -> image projection, in-front tests, the
   image-clipped 2D rectangle of a 3D box.
 * :mod:`~labelfactory.geometry.iou`: exact rotated BEV / 3D IoU and image-box IoU.

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from labelfactory.data.adapters import NUSCENES_CAMERAS, read_image_size
-from labelfactory.data.transforms import matrix_to_quaternion
+from labelfactory.geometry.rotations import matrix_to_quaternion
 from labelfactory.geometry.boxes import rotation_z
 
 #: detection class -> a nuScenes category of it; label -1 (not a detection class) -> an ignored one.

@@ -1,4 +1,4 @@
-"""DatasetConfig, make_adapter, the shared adapter helpers and the quaternion helpers."""
+"""DatasetConfig, make_adapter and the shared adapter helpers."""
 
 from __future__ import annotations
 
@@ -19,9 +19,7 @@ from labelfactory.data.adapters import (
     make_adapter,
     read_image_size,
 )
-from labelfactory.data.transforms import invert_pose, matrix_to_quaternion, pose_matrix, quaternion_to_matrix, yaw_of
 from labelfactory.errors import DataError
-from labelfactory.geometry.boxes import rotation_z
 
 
 def test_config_defaults_and_strictness():
@@ -81,30 +79,6 @@ def test_check_helpers(tmp_path):
     # fingerprints never raise; a missing file still changes the hash
     assert fingerprint_of("k", {"a": 1}, [path]) != fingerprint_of("k", {"a": 1}, [tmp_path / "gone"])
     assert fingerprint_of("k", {"a": np.int64(1)}, []) == fingerprint_of("k", {"a": 1}, [])
-
-
-def test_quaternions():
-    rng = np.random.default_rng(0)
-    q = rng.normal(size=(50, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    R = quaternion_to_matrix(q)
-    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
-    np.testing.assert_allclose(np.linalg.det(R), 1.0)
-    for qi, Ri in zip(q, R):
-        back = matrix_to_quaternion(Ri)
-        np.testing.assert_allclose(back, qi * np.sign(qi[0]), atol=1e-12)
-    half = np.pi / 8
-    quarter_turn = quaternion_to_matrix([np.cos(half), 0, 0, np.sin(half)])
-    np.testing.assert_allclose(quarter_turn, rotation_z(np.array(np.pi / 4)), atol=1e-15)
-    assert yaw_of(rotation_z(np.array(2.5))) == pytest.approx(2.5)
-    with pytest.raises(ValueError):
-        quaternion_to_matrix([0, 0, 0, 0])
-
-
-def test_poses():
-    T = pose_matrix([1.0, 2.0, 3.0], [0.9, 0.1, -0.3, 0.2])
-    np.testing.assert_allclose(invert_pose(T) @ T, np.eye(4), atol=1e-12)
-    np.testing.assert_allclose(invert_pose(T), np.linalg.inv(T), atol=1e-12)
 
 
 def test_synthetic_kind_generates_missing_dataset(tmp_path):

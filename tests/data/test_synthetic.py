@@ -21,7 +21,8 @@ from labelfactory.data.synthetic.generator import frames_per_scene, iter_scenes,
 from labelfactory.data.synthetic.render import CameraRenderer
 from labelfactory.data.synthetic.scene import GAP, ego_box, sample_scene, simulate
 from labelfactory.data.synthetic.writer import TABLES
-from labelfactory.data.transforms import invert_pose, pose_matrix, quaternion_to_matrix, yaw_of
+from labelfactory.geometry.poses import invert_pose, pose_matrix
+from labelfactory.geometry.rotations import quaternion_to_matrix, yaw_of
 from labelfactory.errors import ConfigError
 from labelfactory.geometry.boxes import count_points_in_boxes, normalize_yaw, points_in_boxes, transform_points
 from labelfactory.geometry.iou import bev_overlap_area

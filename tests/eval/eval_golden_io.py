@@ -11,7 +11,7 @@ import numpy as np
 
 from labelfactory.classes import CLASSES
 from labelfactory.eval import EvalBoxes, with_ego_translation
-from labelfactory.eval.rotation import quaternion_yaw
+from labelfactory.geometry.rotations import quaternion_yaw
 
 GOLDENS = Path(__file__).parent / "goldens"
 FUZZ_NAMES = sorted(p.stem for p in GOLDENS.glob("fuzz_*.json"))

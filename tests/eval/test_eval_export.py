@@ -91,7 +91,7 @@ def test_global_yaw_of_flat_poses_adds_up():
 
 
 def read_yaw(f: FrameDetections) -> np.ndarray:
-    from labelfactory.eval.rotation import quaternion_yaw
+    from labelfactory.geometry.rotations import quaternion_yaw
 
     payload = nuscenes_submission([f])
     return quaternion_yaw(np.array([b["rotation"] for b in payload["results"][f.sample_token]]))

@@ -22,8 +22,6 @@ from labelfactory.eval import (
     summary_table,
     with_ego_translation,
 )
-from labelfactory.eval.rotation import matrix_to_quaternion, quaternion_to_matrix, quaternion_yaw, yaw_to_quaternion
-from labelfactory.geometry.boxes import rotation_z
 
 
 def scene(rng: np.random.Generator, n_samples: int = 6, per_sample: int = 12, noise: float = 0.3):
@@ -75,18 +73,6 @@ def test_bad_boxes_raise_named_errors(change, error, message):
     with pytest.raises(error, match=message) as info:
         EvalBoxes(**{**cols, **change}, source="my_preds.parquet")
     assert "my_preds.parquet" in str(info.value) and "fix:" in str(info.value)
-
-
-def test_quaternion_helpers():
-    rng = np.random.default_rng(0)
-    yaw = rng.uniform(-np.pi, np.pi, 50)
-    np.testing.assert_allclose(quaternion_yaw(yaw_to_quaternion(yaw)), yaw, atol=1e-12)
-    np.testing.assert_allclose(quaternion_to_matrix(yaw_to_quaternion(yaw)), rotation_z(yaw), atol=1e-12)
-    q = rng.normal(size=(200, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q *= np.sign(q[:, :1])
-    np.testing.assert_allclose(matrix_to_quaternion(quaternion_to_matrix(q)), q, atol=1e-12)
-    assert quaternion_yaw(np.zeros((1, 4))).tolist() == [0.0]  # pyquaternion's zero quaternion
 
 
 # ------------------------------------------------------------------ filtering

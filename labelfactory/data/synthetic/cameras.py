@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labelfactory.data.transforms import pose_matrix
+from labelfactory.geometry.poses import pose_matrix
 
 #: Image size of the real intrinsics below, pixels.
 REAL_SIZE = (1600, 900)

@@ -26,7 +26,7 @@ from labelfactory.data.synthetic.assets import SceneAssets
 from labelfactory.data.synthetic.cameras import CameraSpec
 from labelfactory.data.synthetic.lidar import Parts
 from labelfactory.data.synthetic.scene import SceneLayout
-from labelfactory.data.transforms import invert_pose
+from labelfactory.geometry.poses import invert_pose
 from labelfactory.geometry.iou import clip_polygons
 
 NEAR = 0.1  # metres

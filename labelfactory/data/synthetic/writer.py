@@ -28,7 +28,7 @@ from labelfactory.data.synthetic.cameras import Rig
 from labelfactory.data.synthetic.catalog import (
     CLASS_SPECS, NUSCENES_ATTRIBUTES, NUSCENES_CATEGORIES, NUSCENES_VISIBILITY,
 )
-from labelfactory.data.transforms import matrix_to_quaternion
+from labelfactory.geometry.rotations import matrix_to_quaternion
 from labelfactory.errors import DataError
 
 LIDAR = "LIDAR_TOP"
