@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from labelfactory.errors import UnknownClassError
 
 #: The 10 nuScenes detection classes, in nuscenes-devkit ``class_range`` order.
@@ -143,6 +145,18 @@ class Split:
 
     def is_seen(self, name: str) -> bool:
         return name in self.seen
+
+    def group(self, name: str) -> str | None:
+        """``"seen"``, ``"unseen"`` or None (a class outside the split) of one class name."""
+        return "seen" if name in self.seen else "unseen" if name in self.unseen else None
+
+    def seen_mask(self, names: list[str] | tuple[str, ...] | np.ndarray) -> np.ndarray:
+        """(N,) bool: True where ``names[i]`` is a seen class."""
+        return np.array([n in self.seen for n in names], dtype=bool)
+
+    def unseen_mask(self, names: list[str] | tuple[str, ...] | np.ndarray) -> np.ndarray:
+        """(N,) bool: True where ``names[i]`` is an unseen class (False outside the split)."""
+        return np.array([n in self.unseen for n in names], dtype=bool)
 
 
 _NOVEL4_UNSEEN = ("truck", "bus", "motorcycle", "traffic_cone")

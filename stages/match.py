@@ -54,8 +54,7 @@ def run_frame(ctx: FrameContext) -> pa.Table:
     cfg: MatchConfig = ctx.cfg
     split = ctx.config.classes.split_obj()
     frame = ctx.frame
-    seen_mask = np.array([split.is_seen(c) for c in frame.gt.classes], dtype=bool)
-    gt = frame.gt.select(seen_mask)  # unseen GT is dropped before anything else reads it
+    gt = frame.gt.select(split.seen_mask(frame.gt.classes))  # unseen GT is dropped before anything else reads it
     dets = ctx.inputs["detect2d"].to_pydict()
     props = ctx.inputs["gbs"].to_pydict()
     proposal_of = {d: p for d, p in zip(props["det_id"], props["proposal_id"])}

@@ -45,7 +45,7 @@ def _markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 def _role(split: Split | None, name: str) -> str:
     if split is None:
         return ""
-    return "seen" if split.is_seen(name) else "unseen" if name in split.unseen else ""
+    return split.group(name) or ""
 
 
 def per_class_table(metrics: DetectionMetrics, split: Split | None = None, digits: int = 3) -> str:

@@ -115,7 +115,7 @@ def proposal_report(
         counts["proposals_out_of_range"] = int((~p_in).sum())
         gt_eval, pred = gt_all.select(g_in), pred.select(p_in)
 
-    group_of = {c: ("seen" if c in split.seen else "unseen" if c in split.unseen else "other") for c in CLASSES}
+    group_of = {c: split.group(c) or "other" for c in CLASSES}
     index = SampleIndex.build(gt_eval, pred, sample_order=frames)
     gt_dist = ego_distance(gt_eval)
     matched_2m = np.zeros(len(gt_eval), dtype=bool)

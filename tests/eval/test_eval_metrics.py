@@ -191,3 +191,17 @@ def test_tables_render_every_class_and_split_columns():
     assert f"{m.nd_score:.3f}" in summary and f"{m.ap_unseen(split):.3f}" in summary
     comp = comparison_table({"ours": m, "half": m}, split)
     assert "Bus*" in comp and "| Car |" in comp.splitlines()[0] + " " and f"{100 * m.mean_ap:.1f}" in comp
+
+
+def test_split_groups_and_masks_of_class_names():
+    from labelfactory.classes import Split
+
+    part = Split("part", seen=("car", "bicycle"), unseen=("bus",))
+    names = np.array(["car", "bus", "truck", "bicycle", "bus"])
+    assert part.seen_mask(names).tolist() == [True, False, False, True, False]
+    assert part.unseen_mask(names).tolist() == [False, True, False, False, True]
+    assert part.seen_mask([]).dtype == bool and part.seen_mask([]).shape == (0,)
+    assert [part.group(c) for c in ("car", "bus", "truck")] == ["seen", "unseen", None]
+    novel4 = SPLITS["novel4"]
+    assert (novel4.seen_mask(CLASSES) == ~novel4.unseen_mask(CLASSES)).all()
+    assert novel4.unseen_mask(CLASSES).sum() == len(novel4.unseen)
