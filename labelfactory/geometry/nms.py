@@ -139,6 +139,35 @@ def _greedy_blocked(
     return np.flatnonzero(alive)
 
 
+def _greedy(
+    n: int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    screen: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    suppresses: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    budget: int,
+) -> np.ndarray:
+    """Greedy NMS of ``n`` boxes in visiting order with sweep intervals ``[lo, hi]`` (n,);
+    returns kept positions.
+
+    ``screen(i, j)`` is the cheap may-suppress test, ``suppresses(i, j)`` the exact one (IoU >
+    threshold). Candidate pairs come from the sweep (:func:`_screened_self_pairs`); when more
+    than ``budget`` pairs overlap on the sweep axis, each kept box instead screens and tests all
+    later alive boxes.
+    """
+    pairs = _screened_self_pairs(lo, hi, screen, budget)
+    if pairs is not None:
+        return _greedy_blocked(n, *pairs, suppresses)
+    alive = np.ones(n, dtype=bool)
+    for k in range(n - 1):
+        if alive[k]:
+            j = k + 1 + np.flatnonzero(alive[k + 1 :])
+            i = np.full(j.size, k)
+            j = j[screen(i, j)]
+            alive[j[suppresses(i[: j.size], j)]] = False
+    return np.flatnonzero(alive)
+
+
 def _may_beat(size_i: np.ndarray, size_j: np.ndarray, inter_bound: np.ndarray, thr: float) -> np.ndarray:
     """False where IoU <= ``inter_bound / (size_i + size_j - inter_bound)`` cannot exceed ``thr``."""
     union = size_i + size_j - inter_bound
@@ -177,18 +206,7 @@ def _nms_rotated_sorted(b: np.ndarray, codes: np.ndarray | None, thr: float, mod
         return hit
 
     axis = 0 if np.ptp(b[:, 0]) >= np.ptp(b[:, 1]) else 1
-    pairs = _screened_self_pairs(b[:, axis] - radius, b[:, axis] + radius, screen, budget)
-    if pairs is not None:
-        return _greedy_blocked(n, *pairs, suppresses)
-    # Too crowded to list candidate pairs: per kept box, screen and test the later alive boxes.
-    alive = np.ones(n, dtype=bool)
-    for k in range(n - 1):
-        if alive[k]:
-            j = k + 1 + np.flatnonzero(alive[k + 1 :])
-            i = np.full(j.size, k)
-            j = j[screen(i, j)]
-            alive[j[suppresses(i[: j.size], j)]] = False
-    return np.flatnonzero(alive)
+    return _greedy(n, b[:, axis] - radius, b[:, axis] + radius, screen, suppresses, budget)
 
 
 def _rank_within_label(codes: np.ndarray) -> np.ndarray:
@@ -282,18 +300,7 @@ def _nms_rects_sorted(r: np.ndarray, codes: np.ndarray | None, thr: float, budge
     def suppresses(i: np.ndarray, j: np.ndarray) -> np.ndarray:
         return rect_iou(r[i], r[j]) > thr
 
-    pairs = _screened_self_pairs(r[:, 0], r[:, 2], screen, budget)
-    if pairs is not None:
-        return _greedy_blocked(n, *pairs, suppresses)
-    alive = np.ones(n, dtype=bool)
-    for k in range(n - 1):
-        if alive[k]:
-            j = k + 1 + np.flatnonzero(alive[k + 1 :])
-            i = np.full(j.size, k)
-            ok = screen(i, j)
-            j = j[ok]
-            alive[j[suppresses(i[: j.size], j)]] = False
-    return np.flatnonzero(alive)
+    return _greedy(n, r[:, 0], r[:, 2], screen, suppresses, budget)
 
 
 def _run_rects(boxes, scores, groups, iou_threshold, budget) -> np.ndarray:
