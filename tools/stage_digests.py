@@ -8,7 +8,7 @@ module owns the fixed run and the digest; the test and this script share it.
 The fixed run: a synthetic dataset (:data:`DATASET`: 8 frames, 2 scenes, 160x90, seed 5),
 shards of 4 frames, every registered stage through ``predict`` with tiny teacher/student
 models trained for a few steps and low score floors so every source of the pool has rows
-(:func:`fixed_overrides`), torch on one thread. About half a
+(:func:`fixed_config`), torch on one thread. About half a
 minute on 2 cores.
 
 The digest of a map stage is the sha256 of its rows in shard order, canonicalised: floats
@@ -47,46 +47,35 @@ DECIMALS = 4
 DATASET = {"frames": 8, "scenes": 2, "seed": 5, "width": 160, "height": 90}
 
 
-def fixed_overrides(dataset_root: Path, run_dir: Path) -> list[str]:
-    """``section.key=value`` overrides of the fixed run (tiny models, a few training steps)."""
+def fixed_config(dataset_root: Path, run_dir: Path):
+    """The validated config of the fixed run (tiny models, a few training steps, low score floors)."""
+    from labelfactory.config import config_from_dict, config_to_dict, load_config
     from labelfactory.models import StudentConfig, TeacherConfig
 
-    def toml(value) -> str:
-        if isinstance(value, bool):
-            return "true" if value else "false"
-        if isinstance(value, (int, float)):
-            return repr(value)
-        if isinstance(value, str):
-            return json.dumps(value)
-        if isinstance(value, (list, tuple)):
-            return "[" + ", ".join(toml(v) for v in value) + "]"
-        return "{" + ", ".join(f"{k} = {toml(v)}" for k, v in value.items() if v is not None) + "}"
-
-    teacher = TeacherConfig.tiny(lidar=True).model_dump(mode="json") | {"score_threshold": 0.0}
-    student = StudentConfig.tiny().model_dump(mode="json")
     train = "{steps = 6, warmup_steps = 2, checkpoint_every = 3, log_every = 3}"
-    return [
-        f"run.dir={toml(str(run_dir))}", "run.shard_size=4",
-        'dataset.kind="nuscenes"', f"dataset.root={toml(str(dataset_root))}", 'dataset.version="v1.0-synthetic"',
-        f"teacher.model={toml(teacher)}", "teacher.epochs=0", f"teacher.train={train}",
-        f"student.model={toml(student)}", "student.epochs=0", f"student.train={train}",
+    data = config_to_dict(load_config(None, [
+        f"run.dir={json.dumps(str(run_dir))}", "run.shard_size=4",
+        'dataset.kind="nuscenes"', f"dataset.root={json.dumps(str(dataset_root))}", 'dataset.version="v1.0-synthetic"',
+        "teacher.epochs=0", f"teacher.train={train}", "student.epochs=0", f"student.train={train}",
         "teacher_heatmaps.k=16", "holdout.val_fraction=0.5", "holdout.seed=0",
         "refine.global_top_k=8", "refine.global_min_score=0.0", "fuse.min_score=0.0", "student.pseudo_min_score=0.0",
-    ]
+    ]))
+    data["teacher"]["model"] = TeacherConfig.tiny(lidar=True).model_dump(mode="json") | {"score_threshold": 0.0}
+    data["student"]["model"] = StudentConfig.tiny().model_dump(mode="json")
+    return config_from_dict(data)
 
 
 def run_fixed(work: Path):
     """Generate the fixed dataset under ``work`` and run every registered stage; returns the config."""
     import torch
 
-    from labelfactory.config import load_config
     from labelfactory.data.synthetic import generate
     from labelfactory.runtime.runner import Runner
 
     torch.set_num_threads(1)
     root = work / "dataset"
     generate(root, **DATASET)
-    cfg = load_config(None, fixed_overrides(root, work / "run"))
+    cfg = fixed_config(root, work / "run")
     runner = Runner(cfg)
     try:
         runner.run()
