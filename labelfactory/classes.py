@@ -1,12 +1,14 @@
-"""Class vocabulary, dataset name maps, seen/unseen splits and common-knowledge size priors.
+"""Class vocabulary, the category-map record, seen/unseen splits and common-knowledge size priors.
 
 The vocabulary is the 10 nuScenes detection classes, in the devkit's evaluation order. Every
-dataset adapter maps its own category names into it through :func:`to_detection_class`.
+dataset adapter maps its own category names into it through its own :class:`CategoryMap`
+(defined next to the adapter, e.g. ``labelfactory.data.kitti.KITTI_CATEGORIES``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Mapping
 
 import numpy as np
 
@@ -26,49 +28,6 @@ CLASSES: tuple[str, ...] = (
     "barrier",
 )
 CLASS_INDEX: dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
-
-#: nuScenes category -> detection class (devkit ``category_to_detection_name``).
-NUSCENES_CATEGORY_MAP: dict[str, str] = {
-    "movable_object.barrier": "barrier",
-    "vehicle.bicycle": "bicycle",
-    "vehicle.bus.bendy": "bus",
-    "vehicle.bus.rigid": "bus",
-    "vehicle.car": "car",
-    "vehicle.construction": "construction_vehicle",
-    "vehicle.motorcycle": "motorcycle",
-    "human.pedestrian.adult": "pedestrian",
-    "human.pedestrian.child": "pedestrian",
-    "human.pedestrian.construction_worker": "pedestrian",
-    "human.pedestrian.police_officer": "pedestrian",
-    "movable_object.trafficcone": "traffic_cone",
-    "vehicle.trailer": "trailer",
-    "vehicle.truck": "truck",
-}
-
-#: KITTI object label type -> detection class. ``DontCare`` and ``Misc`` map to None (not GT).
-KITTI_TYPE_MAP: dict[str, str | None] = {
-    "Car": "car",
-    "Van": "car",
-    "Truck": "truck",
-    "Pedestrian": "pedestrian",
-    "Person_sitting": "pedestrian",
-    "Cyclist": "bicycle",
-    "Tram": None,
-    "Misc": None,
-    "DontCare": None,
-}
-
-#: nuScenes category names the dataset uses but the detection benchmark ignores.
-NUSCENES_IGNORED_PREFIXES: tuple[str, ...] = (
-    "animal",
-    "human.pedestrian.personal_mobility",
-    "human.pedestrian.stroller",
-    "human.pedestrian.wheelchair",
-    "movable_object.debris",
-    "movable_object.pushable_pullable",
-    "static_object.bicycle_rack",
-    "vehicle.emergency",
-)
 
 #: Common-knowledge object sizes (l, w, h) in metres: typical manufacturer / road-code figures,
 #: *not* statistics of any annotated dataset, so unseen classes get no label leak. Sources:
@@ -183,25 +142,34 @@ def get_split(name: str, seen: list[str] | None = None, unseen: list[str] | None
     return SPLITS[name]
 
 
-def to_detection_class(dataset: str, name: str) -> str | None:
-    """Map a dataset-specific category to a detection class; None means 'not a GT object'.
+@dataclass(frozen=True)
+class CategoryMap:
+    """How one dataset's category names become detection classes.
 
-    Raises :class:`UnknownClassError` for names the map has never seen, so a typo or a new
-    category never silently drops boxes.
+    ``names``: category -> detection class, or None for 'not a GT object' (e.g. KITTI
+    ``DontCare``). ``passthrough``: a detection-class name maps to itself. ``ignored_prefixes``:
+    categories starting with one of these are not GT objects. Lookups try ``names``, then the
+    passthrough, then the prefixes.
     """
-    if dataset == "nuscenes":
-        if name in NUSCENES_CATEGORY_MAP:
-            return NUSCENES_CATEGORY_MAP[name]
-        if name in CLASS_INDEX:
+
+    dataset: str
+    names: Mapping[str, str | None] = field(default_factory=dict)
+    passthrough: bool = True
+    ignored_prefixes: tuple[str, ...] = ()
+
+    def to_class(self, name: str) -> str | None:
+        """The detection class of category ``name``; None means 'not a GT object'.
+
+        Raises :class:`UnknownClassError` for names the map has never seen, so a typo or a new
+        category never silently drops boxes.
+        """
+        if name in self.names:
+            return self.names[name]
+        if self.passthrough and name in CLASS_INDEX:
             return name
-        if name.startswith(NUSCENES_IGNORED_PREFIXES):
+        if self.ignored_prefixes and name.startswith(self.ignored_prefixes):
             return None
-    elif dataset == "kitti":
-        if name in KITTI_TYPE_MAP:
-            return KITTI_TYPE_MAP[name]
-    elif name in CLASS_INDEX:
-        return name
-    raise UnknownClassError(
-        f"category {name!r} has no detection-class mapping for dataset {dataset!r}",
-        fix="add it to the map in labelfactory/classes.py",
-    )
+        raise UnknownClassError(
+            f"category {name!r} has no detection-class mapping for dataset {self.dataset!r}",
+            fix=f"add it to the {self.dataset} category map (or use a detection-class name: {', '.join(CLASSES)})",
+        )

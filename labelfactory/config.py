@@ -3,7 +3,7 @@
 Layout of a config file::
 
     [run]        name, dir, shard_size, workers, scheduler, retries, on_error
-    [dataset]    kind, root, version, ...            (labelfactory.data.adapters.DatasetConfig)
+    [dataset]    kind, root, ... (the kind's keys)  (labelfactory.data.adapters.DatasetConfig)
     [classes]    split = "novel4" | "novel7" | custom seen/unseen lists
     [holdout]    val_fraction, seed: train/validation split by scene
     [<stage>]    one section per registered stage    (the stage's ``config_type``)
@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationError, create_model, model_validator
 
 from labelfactory.classes import Split, get_split
 from labelfactory.errors import ConfigError
@@ -109,7 +109,7 @@ def _config_model() -> type[BaseModel]:
 
     fields: dict[str, Any] = {
         "run": (RunSection, RunSection()),
-        "dataset": (DatasetConfig, DatasetConfig()),
+        "dataset": (SerializeAsAny[DatasetConfig], DatasetConfig()),
         "classes": (ClassesSection, ClassesSection()),
         "holdout": (HoldoutSection, HoldoutSection()),
     }
@@ -224,4 +224,5 @@ def canonical_hash(obj: Any) -> str:
 def stage_config_hash(cfg: BaseModel, stage_name: str, uses: tuple[str, ...]) -> str:
     """Cache-key hash of one stage: its own section plus the global sections it uses."""
     data = config_to_dict(cfg)
-    return canonical_hash({"stage": data[stage_name], "uses": {u: data[u] for u in uses}})
+    views = {u: getattr(getattr(cfg, u), "hash_view", lambda u=u: data[u])() for u in uses}
+    return canonical_hash({"stage": data[stage_name], "uses": views})

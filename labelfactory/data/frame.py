@@ -11,14 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
+from labelfactory.data.lidar import lidar_format
 from labelfactory.errors import DataError
 from labelfactory.geometry.boxes import BOX_DIM
-
-#: Supported LiDAR file formats: name -> number of float32 values per point.
-POINT_FORMATS: dict[str, int] = {
-    "nuscenes_bin": 5,  # x, y, z, intensity, ring  (.pcd.bin)
-    "kitti_bin": 4,  # x, y, z, reflectance
-}
 
 
 @dataclass(frozen=True)
@@ -96,7 +91,7 @@ class Frame:
     """One LiDAR sweep with its cameras and (optional) GT.
 
     ``lidar2ego`` / ``ego2global``: (4, 4) poses, identity when the dataset has none.
-    ``timestamp``: microseconds. ``lidar_format``: a key of :data:`POINT_FORMATS`.
+    ``timestamp``: microseconds. ``lidar_format``: a name in :data:`labelfactory.data.lidar.LIDAR_FORMATS`.
     """
 
     frame_id: str
@@ -122,28 +117,13 @@ class Frame:
 
 
 def load_points(path: str | Path, fmt: str) -> np.ndarray:
-    """Read and validate a LiDAR file. Returns (P, C) float32, C = ``POINT_FORMATS[fmt]``.
+    """Read and validate a LiDAR file. Returns (P, C) float32, C = the format's ``dims``.
 
-    Raises :class:`DataError` naming the file when it is missing, truncated (size not a multiple of
-    the point record), empty, or holds NaN/inf coordinates.
+    Raises :class:`DataError` naming the file when the format is unknown, or the file is missing,
+    truncated (size not a multiple of the point record), empty, or holds NaN/inf coordinates.
     """
     path = Path(path)
-    if fmt not in POINT_FORMATS:
-        raise DataError(f"unknown lidar format {fmt!r}", where=path, fix=f"use one of {sorted(POINT_FORMATS)}")
-    dims = POINT_FORMATS[fmt]
-    try:
-        raw = np.fromfile(path, dtype=np.float32)
-    except FileNotFoundError:
-        raise DataError("lidar file not found", where=path, fix="check the dataset root and that the file was copied") from None
-    except OSError as exc:
-        raise DataError(f"lidar file unreadable: {exc}", where=path, fix="check permissions / disk") from None
-    if raw.size % dims:
-        raise DataError(
-            f"lidar file holds {raw.size} float32 values, not a multiple of {dims} ({fmt}): truncated or wrong format",
-            where=path,
-            fix="re-copy the file or set the right lidar format",
-        )
-    pts = raw.reshape(-1, dims)
+    pts = (spec := lidar_format(fmt, where=path)).read(path, spec)
     if pts.shape[0] == 0:
         raise DataError("lidar file has no points", where=path, fix="drop this frame or re-export the sweep")
     bad = ~np.all(np.isfinite(pts[:, :4]), axis=1)

@@ -22,16 +22,31 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from labelfactory.classes import to_detection_class
-from labelfactory.data.adapters import check_unique, fingerprint_of, read_image_size, select_cameras
+from labelfactory.classes import CategoryMap
+from labelfactory.data.adapters import AdapterKind, DatasetConfig
+from labelfactory.data.checks import check_unique, fingerprint_of, read_image_size, select_cameras
 from labelfactory.data.frame import Camera, Frame, GTBoxes, load_points
 from labelfactory.errors import DataError, UnknownClassError
 from labelfactory.geometry.boxes import count_points_in_boxes, normalize_yaw
 
 KITTI_CAMERA = "CAM2"
+#: KITTI object label type -> detection class. ``DontCare``, ``Misc`` and ``Tram`` map to None (not GT).
+KITTI_TYPE_MAP: dict[str, str | None] = {
+    "Car": "car",
+    "Van": "car",
+    "Truck": "truck",
+    "Pedestrian": "pedestrian",
+    "Person_sitting": "pedestrian",
+    "Cyclist": "bicycle",
+    "Tram": None,
+    "Misc": None,
+    "DontCare": None,
+}
+KITTI_CATEGORIES = CategoryMap("kitti", KITTI_TYPE_MAP, passthrough=False)
 #: calibration keys and their value counts; alternatives used by KITTI tracking / raw exports.
 _CALIB_KEYS: dict[str, tuple[tuple[str, ...], int]] = {
     "P2": (("P2",), 12),
@@ -228,7 +243,7 @@ class KittiAdapter:
         out = []
         for lb in read_labels(path):
             try:
-                cls = to_detection_class("kitti", lb.type)
+                cls = KITTI_CATEGORIES.to_class(lb.type)
             except UnknownClassError as exc:
                 raise UnknownClassError(exc.message, where=f"{path}:{lb.line}", fix=exc.fix) from None
             if cls is not None:
@@ -252,3 +267,16 @@ class KittiAdapter:
             num_points=count_points_in_boxes(points, boxes),
             ids=np.array([f"{frame_id}:{lb.line - 1}" for lb in labels], dtype=object),
         )
+
+
+class KittiConfig(DatasetConfig):
+    """``root``: the folder holding ``training/`` or ``velodyne/``."""
+
+    kind: Literal["kitti"] = "kitti"
+
+
+def build(cfg: KittiConfig) -> KittiAdapter:
+    return KittiAdapter(cfg.root, cfg.cameras, cfg.max_frames)
+
+
+ADAPTER = AdapterKind("kitti", KittiConfig, build, KITTI_CATEGORIES)

@@ -21,18 +21,13 @@ from __future__ import annotations
 import json
 from collections import defaultdict
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from labelfactory.classes import to_detection_class
-from labelfactory.data.adapters import (
-    NUSCENES_CAMERAS,
-    check_lidar_file,
-    check_unique,
-    fingerprint_of,
-    read_image_size,
-    select_cameras,
-)
+from labelfactory.classes import CategoryMap
+from labelfactory.data.adapters import AdapterKind, DatasetConfig
+from labelfactory.data.checks import check_lidar_file, check_unique, fingerprint_of, read_image_size, select_cameras
 from labelfactory.data.frame import Camera, Frame, GTBoxes
 from labelfactory.geometry.poses import invert_pose, pose_matrix
 from labelfactory.geometry.rotations import quaternion_to_matrix, yaw_of
@@ -45,6 +40,46 @@ REQUIRED_TABLES: tuple[str, ...] = (
     "sample_annotation", "instance", "category",
 )
 LIDAR_CHANNEL = "LIDAR_TOP"
+#: nuScenes camera channels in the devkit's order.
+NUSCENES_CAMERAS: tuple[str, ...] = (
+    "CAM_FRONT",
+    "CAM_FRONT_RIGHT",
+    "CAM_FRONT_LEFT",
+    "CAM_BACK",
+    "CAM_BACK_LEFT",
+    "CAM_BACK_RIGHT",
+)
+#: nuScenes category -> detection class (devkit ``category_to_detection_name``); categories the
+#: detection benchmark ignores are not GT objects.
+NUSCENES_CATEGORIES = CategoryMap(
+    "nuscenes",
+    {
+        "movable_object.barrier": "barrier",
+        "vehicle.bicycle": "bicycle",
+        "vehicle.bus.bendy": "bus",
+        "vehicle.bus.rigid": "bus",
+        "vehicle.car": "car",
+        "vehicle.construction": "construction_vehicle",
+        "vehicle.motorcycle": "motorcycle",
+        "human.pedestrian.adult": "pedestrian",
+        "human.pedestrian.child": "pedestrian",
+        "human.pedestrian.construction_worker": "pedestrian",
+        "human.pedestrian.police_officer": "pedestrian",
+        "movable_object.trafficcone": "traffic_cone",
+        "vehicle.trailer": "trailer",
+        "vehicle.truck": "truck",
+    },
+    ignored_prefixes=(
+        "animal",
+        "human.pedestrian.personal_mobility",
+        "human.pedestrian.stroller",
+        "human.pedestrian.wheelchair",
+        "movable_object.debris",
+        "movable_object.pushable_pullable",
+        "static_object.bicycle_rack",
+        "vehicle.emergency",
+    ),
+)
 #: ``box_velocity``'s ``max_time_diff`` (seconds); doubled for centred differences.
 MAX_VELOCITY_GAP_S = 1.5
 
@@ -117,7 +152,7 @@ class NuScenesAdapter:
         self._category_class: dict[str, str | None] = {}
         for token, name in self._category_name.items():
             try:
-                self._category_class[token] = to_detection_class("nuscenes", name)
+                self._category_class[token] = NUSCENES_CATEGORIES.to_class(name)
             except UnknownClassError as exc:
                 raise UnknownClassError(exc.message, where=self.table_dir / "category.json", fix=exc.fix) from None
 
@@ -298,3 +333,18 @@ class NuScenesAdapter:
             # The broken annotation fails its own frame; here its neighbours' velocity is unknown.
             return np.full(3, np.nan)
         return (np.asarray(last["translation"], dtype=np.float64) - np.asarray(first["translation"], dtype=np.float64)) / dt
+
+
+class NuScenesConfig(DatasetConfig):
+    """``root``: the folder holding ``<version>/``, ``samples/`` and ``sweeps/``."""
+
+    kind: Literal["nuscenes"] = "nuscenes"
+    #: table folder under ``root``.
+    version: str = "v1.0-mini"
+
+
+def build(cfg: NuScenesConfig) -> NuScenesAdapter:
+    return NuScenesAdapter(cfg.root, cfg.version, cfg.cameras, cfg.max_frames)
+
+
+ADAPTER = AdapterKind("nuscenes", NuScenesConfig, build, NUSCENES_CATEGORIES)

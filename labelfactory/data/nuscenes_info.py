@@ -22,18 +22,13 @@ from __future__ import annotations
 
 import pickle
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from labelfactory.classes import to_detection_class
-from labelfactory.data.adapters import (
-    NUSCENES_CAMERAS,
-    check_lidar_file,
-    check_unique,
-    fingerprint_of,
-    read_image_size,
-    select_cameras,
-)
+from labelfactory.data.adapters import AdapterKind, DatasetConfig
+from labelfactory.data.checks import check_lidar_file, check_unique, fingerprint_of, read_image_size, select_cameras
+from labelfactory.data.nuscenes import NUSCENES_CAMERAS, NUSCENES_CATEGORIES
 from labelfactory.data.frame import Camera, Frame, GTBoxes
 from labelfactory.errors import DataError, UnknownClassError
 from labelfactory.geometry.boxes import normalize_yaw
@@ -88,7 +83,7 @@ class NuScenesInfoAdapter:
         label_class: dict[int, str | None] = {-1: None}
         for name, label in categories.items():
             try:
-                label_class[int(label)] = to_detection_class("nuscenes", str(name))
+                label_class[int(label)] = NUSCENES_CATEGORIES.to_class(str(name))
             except UnknownClassError as exc:
                 raise UnknownClassError(exc.message, where=f"{self.info_path} metainfo.categories", fix=exc.fix) from None
         return info["data_list"], label_class
@@ -249,3 +244,18 @@ def _matrix(value: object, shape: tuple[int, int] | None, what: str, where: str)
         raise DataError(f"{what} must be a finite {shape or '3x3/4x4'} matrix, got shape {m.shape}", where=where,
                         fix="re-create the info file")
     return m
+
+
+class NuScenesInfoConfig(DatasetConfig):
+    """``root``: the info file's folder."""
+
+    kind: Literal["nuscenes-info"] = "nuscenes-info"
+    #: the mmdetection3d .pkl (absolute, or relative to ``root``); default: the single ``*.pkl`` under ``root``.
+    info_file: str = ""
+
+
+def build(cfg: NuScenesInfoConfig) -> NuScenesInfoAdapter:
+    return NuScenesInfoAdapter(cfg.root, cfg.info_file, cfg.cameras, cfg.max_frames)
+
+
+ADAPTER = AdapterKind("nuscenes-info", NuScenesInfoConfig, build, NUSCENES_CATEGORIES)

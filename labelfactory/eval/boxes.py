@@ -135,7 +135,7 @@ class EvalBoxes:
             raise UnknownClassError(
                 f"unknown detection class {self.name[first]!r} (row {first}, sample {self.sample[first]!r})",
                 where=self.source,
-                fix=f"map names to one of {', '.join(CLASSES)} with labelfactory.classes.to_detection_class",
+                fix=f"map names to one of {', '.join(CLASSES)} with the dataset's labelfactory.classes.CategoryMap",
             )
         known = self.attribute == ""
         for a in ATTRIBUTE_NAMES:

@@ -27,8 +27,9 @@ from typing import Sequence
 
 import numpy as np
 
-from labelfactory.classes import CLASS_INDEX, KITTI_TYPE_MAP
+from labelfactory.classes import CLASS_INDEX
 from labelfactory.data.frame import Camera
+from labelfactory.data.kitti import KITTI_TYPE_MAP
 from labelfactory.errors import DataError, UnknownClassError
 from labelfactory.geometry.boxes import as_boxes, normalize_yaw, transform_points
 from labelfactory.geometry.projection import box_to_image_rect

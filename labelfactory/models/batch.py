@@ -25,6 +25,7 @@ import torch
 
 from labelfactory.classes import CLASS_INDEX, check_class
 from labelfactory.data.frame import Camera, Frame
+from labelfactory.data.lidar import lidar_format as get_lidar_format
 from labelfactory.errors import DataError
 from labelfactory.models.config import StudentConfig, TeacherConfig
 from labelfactory.models.grid import BEVGrid
@@ -32,8 +33,6 @@ from labelfactory.models.hpd import HeatmapProposals
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-#: Factor that maps each LiDAR format's intensity to [0, 1].
-INTENSITY_SCALE: dict[str, float] = {"nuscenes_bin": 1.0 / 255.0, "kitti_bin": 1.0}
 
 
 @dataclass(frozen=True)
@@ -220,10 +219,9 @@ def prepare_points(points: np.ndarray, lidar_format: str, grid: BEVGrid, max_poi
     pts = np.asarray(points, dtype=np.float32)
     if pts.ndim != 2 or pts.shape[1] < 4:
         raise DataError(f"points must be (P, >=4), got {pts.shape}", where=seed_key, fix="load points with Frame.points()")
-    if lidar_format not in INTENSITY_SCALE:
-        raise DataError(f"unknown lidar format {lidar_format!r}", where=seed_key, fix=f"use one of {sorted(INTENSITY_SCALE)}")
+    scale = get_lidar_format(lidar_format, where=seed_key).intensity_scale
     out = pts[:, :4].copy()
-    out[:, 3] = np.clip(out[:, 3] * INTENSITY_SCALE[lidar_format], 0.0, 1.0)
+    out[:, 3] = np.clip(out[:, 3] * scale, 0.0, 1.0)
     x, y, z = out[:, 0], out[:, 1], out[:, 2]
     keep = (x >= grid.x_min) & (x < grid.x_max) & (y >= grid.y_min) & (y < grid.y_max) & (z >= grid.z_min) & (z < grid.z_max)
     out = out[keep]

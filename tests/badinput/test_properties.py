@@ -12,12 +12,12 @@ import pyarrow.parquet as pq
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from labelfactory.data.frame import POINT_FORMATS
+from labelfactory.data.lidar import lidar_format
 from labelfactory.store.shards import read_stage
 from tests.badinput.conftest import Dataset, copy_dataset
 from tests.distributed.pipeline import invoke, set_args
 
-POINT_BYTES = 4 * POINT_FORMATS["nuscenes_bin"]
+POINT_BYTES = lidar_format("nuscenes_bin").record_bytes
 FAST = settings(max_examples=8, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from labelfactory.data.adapters import NUSCENES_CAMERAS, read_image_size
+from labelfactory.data.checks import read_image_size
+from labelfactory.data.nuscenes import NUSCENES_CAMERAS
 from labelfactory.geometry.rotations import matrix_to_quaternion
 from labelfactory.geometry.boxes import rotation_z
 

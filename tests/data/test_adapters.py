@@ -10,22 +10,17 @@ import pydantic
 import pytest
 
 from tests.data.data_fixture_paths import KITTI, NUSCENES_DEMO
-from labelfactory.data.adapters import (
-    Adapter,
-    DatasetConfig,
-    check_lidar_file,
-    check_unique,
-    fingerprint_of,
-    make_adapter,
-    read_image_size,
-)
+from labelfactory.data.adapters import Adapter, DatasetConfig, make_adapter
+from labelfactory.data.checks import check_lidar_file, check_unique, fingerprint_of, read_image_size
 from labelfactory.errors import DataError
 
 
 def test_config_defaults_and_strictness():
     cfg = DatasetConfig()
     assert (cfg.kind, cfg.root, cfg.version) == ("synthetic", "data/synthetic", "v1.0-mini")
-    assert (cfg.info_file, cfg.cameras, cfg.max_frames, cfg.synth) == ("", [], 0, {})
+    assert (cfg.cameras, cfg.max_frames, cfg.synth) == ([], 0, {})
+    assert DatasetConfig(kind="nuscenes-info").info_file == ""
+    assert DatasetConfig(kind="nuscenes").version == "v1.0-mini"
     with pytest.raises(pydantic.ValidationError):
         DatasetConfig(rooot="x")
     with pytest.raises(pydantic.ValidationError):

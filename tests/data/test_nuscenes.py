@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from tests.data.data_fixture_paths import NUSCENES_DEMO
-from labelfactory.data.adapters import NUSCENES_CAMERAS, Adapter, DatasetConfig, make_adapter
-from labelfactory.data.nuscenes import NuScenesAdapter
+from labelfactory.data.adapters import Adapter, DatasetConfig, make_adapter
+from labelfactory.data.nuscenes import NUSCENES_CAMERAS, NuScenesAdapter
 from labelfactory.data.nuscenes_info import NuScenesInfoAdapter
 from labelfactory.errors import DataError, UnknownClassError
 from labelfactory.geometry.boxes import count_points_in_boxes, normalize_yaw

@@ -11,7 +11,8 @@ import pytest
 
 from tests.data.data_fixture_paths import NUSCENES_DEMO
 from labelfactory.classes import CLASSES
-from labelfactory.data.adapters import NUSCENES_CAMERAS, Adapter, DatasetConfig, make_adapter
+from labelfactory.data.adapters import Adapter, DatasetConfig, make_adapter
+from labelfactory.data.nuscenes import NUSCENES_CAMERAS
 from labelfactory.data.nuscenes_info import NuScenesInfoAdapter
 from labelfactory.errors import ConfigError, DataError, UnknownClassError
 from labelfactory.geometry.boxes import count_points_in_boxes
