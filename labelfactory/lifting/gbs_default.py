@@ -274,8 +274,9 @@ def select_seeds(obj: Objective, owner: np.ndarray, seeds: np.ndarray,
 # --------------------------------------------------------------------------- refinement
 
 
-def refine(obj: Objective, owner: np.ndarray, seeds: np.ndarray, params: SearchParams,
-           rounds: int | None = None, prune_after: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def pattern_search(obj: Objective, owner: np.ndarray, seeds: np.ndarray, params: SearchParams,
+                   rounds: int | None = None,
+                   prune_after: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pattern search from ``seeds`` (K, 7) over (radial, lateral, yaw, l, w, h scales).
 
     Each round explores +-step along every coordinate of every seed, ranked by
@@ -386,7 +387,7 @@ def fit_objects(evidences: list[Evidence], ground: GroundModel, params: SearchPa
     obj = Objective(evidences, ground, params)
     (o1, s1), (o2, s2) = sweep_seeds(obj, params), lshape_seeds(obj, params)
     owner, boxes = select_seeds(obj, np.concatenate([o1, o2]), np.concatenate([s1, s2]), params)
-    owner, boxes, values = refine(obj, owner, boxes, params)
+    owner, boxes, values = pattern_search(obj, owner, boxes, params)
     return _finish(obj, owner, boxes, values, params)
 
 
@@ -414,7 +415,7 @@ def fit_joint(groups: list[list[Evidence]], seeds: list[np.ndarray], ground: Gro
     obj = Objective(merged, ground, params)
     owner = np.concatenate([np.full(len(sd), k) for k, sd in enumerate(seeds)])
     starts = np.concatenate([np.asarray(sd, dtype=np.float64).reshape(-1, 7) for sd in seeds])
-    owner, boxes, values = refine(obj, owner, starts, params, rounds=params.joint_rounds, prune_after=0)
+    owner, boxes, values = pattern_search(obj, owner, starts, params, rounds=params.joint_rounds, prune_after=0)
     return _finish(obj, owner, boxes, values, params)
 
 

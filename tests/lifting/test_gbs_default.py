@@ -145,12 +145,12 @@ def test_seed_selection_keeps_distinct_seeds_within_the_margin(camera):
 
 
 def test_refinement_never_lowers_the_objective(camera):
-    from labelfactory.lifting.gbs_default import refine, sweep_seeds
+    from labelfactory.lifting.gbs_default import pattern_search, sweep_seeds
 
     obj, p = _search_setup(camera)
     owner, seeds = sweep_seeds(obj, p)
     start = obj(owner, seeds)
-    out_owner, boxes, values = refine(obj, owner, seeds, p, prune_after=99)
+    out_owner, boxes, values = pattern_search(obj, owner, seeds, p, prune_after=99)
     np.testing.assert_array_equal(out_owner, owner)
     np.testing.assert_allclose(values, obj(owner, boxes), atol=1e-6)
     assert np.all(values >= start - 1e-9) and np.any(values > start + 0.05)
