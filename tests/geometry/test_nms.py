@@ -47,22 +47,13 @@ def pair_budget(budget: int, block: int = nms_module._BLOCK_PAIRS):
 @both_paths
 @settings(max_examples=40, deadline=None)
 @given(scene, threshold, st.sampled_from(["bev", "3d"]))
-def test_nms_bev_matches_greedy_reference(budget, block, data, thr, mode):
+def test_nms_matches_greedy_reference_overall_and_per_label(budget, block, data, thr, mode):
     with pair_budget(budget, block):
-        b, scores, _ = data
+        b, scores, labels = data
         iou = (bev_iou if mode == "bev" else iou_3d)(b, b)
         kept = nms_bev(b, scores, thr, mode=mode)
         assert kept.dtype == np.int64
         assert kept.tolist() == greedy_reference(iou, scores, thr)
-
-
-@both_paths
-@settings(max_examples=40, deadline=None)
-@given(scene, threshold, st.sampled_from(["bev", "3d"]))
-def test_class_aware_nms_matches_per_label_reference(budget, block, data, thr, mode):
-    with pair_budget(budget, block):
-        b, scores, labels = data
-        iou = (bev_iou if mode == "bev" else iou_3d)(b, b)
         kept = class_aware_nms(b, scores, np.array(labels, dtype=object), thr, mode=mode)
         assert kept.tolist() == greedy_reference(iou, scores, thr, labels)
         # integer labels give the same answer as names
