@@ -2,13 +2,12 @@
 
 One row per detection (schemas.DETECTIONS_2D): frame, camera, pixel box, class, score, detector
 name and version. Every class of the split is prompted, seen and unseen alike: they are only
-names to a 2D detector. Backends (``detect2d.backend``):
-
-* ``hf``: OWLv2 / OWL-ViT / Grounding DINO through transformers, from a local folder;
-* ``file``: detections made elsewhere (COCO JSON + image map, Parquet, SAM3 metadata);
-* ``simulated`` (default): projected GT with an explicit noise model; shards carry
-  ``labelfactory.simulated = "true"`` and reports built on them must say so;
-* ``dataset``: the dataset's own 2D annotations (score 1.0), to measure lifting on GT 2D boxes.
+names to a 2D detector. ``detect2d.backend`` names a backend registered in
+:mod:`labelfactory.detectors` (:mod:`~labelfactory.detectors.registry`): ``hf`` (OWLv2 / OWL-ViT /
+Grounding DINO from a local folder), ``file`` (detections made elsewhere), ``simulated`` (the
+default: projected GT with an explicit noise model; shards carry ``labelfactory.simulated =
+"true"``) and ``dataset`` (the dataset's own 2D annotations, score 1.0). Each backend's options
+are the ``[detect2d.<backend>]`` sub-table.
 
 All backends share the post-processing of :func:`labelfactory.detectors.base.finalize`: clip to
 the image, ``min_score``, per camera and class NMS at ``nms_iou`` (not for ``dataset``), and a
@@ -21,25 +20,21 @@ from pathlib import Path
 from typing import Any, Literal
 
 import pyarrow as pa
-from pydantic import Field
+from pydantic import Field, create_model
 
 from labelfactory.classes import CLASSES
 from labelfactory.config import Section
-from labelfactory.detectors import dataset as dataset_backend
-from labelfactory.detectors import file as file_backend
-from labelfactory.detectors import simulated as simulated_backend
 from labelfactory.detectors.base import Detector2D, finalize
-from labelfactory.detectors.file import FileConfig
-from labelfactory.detectors.hf import HFConfig
-from labelfactory.detectors.simulated import SimulatedConfig
+from labelfactory.detectors.registry import backends
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import DETECTIONS_2D
 
 
-class Detect2DConfig(Section):
-    """The detect2d section. Backend-specific knobs live in ``hf``, ``file`` and ``simulated``."""
+class Detect2DKeys(Section):
+    """The keys of the detect2d section every backend shares (the prompt keys are read by ``hf``)."""
 
-    backend: Literal["simulated", "hf", "file", "dataset"] = "simulated"
+    #: a registered backend name (:data:`Detect2DConfig` narrows it to the registered names).
+    backend: str = "simulated"
     #: per camera and class NMS IoU threshold (>= 1 disables NMS).
     nms_iou: float = Field(0.5, ge=0.0, le=1.0)
     #: detections scoring below this are dropped.
@@ -50,9 +45,16 @@ class Detect2DConfig(Section):
     caption_template: str = "a {name}"
     #: class -> words used in prompts instead of the humanised class name (e.g. pedestrian: person).
     prompt_names: dict[str, str] = {}
-    hf: HFConfig = HFConfig()
-    file: FileConfig = FileConfig()
-    simulated: SimulatedConfig = SimulatedConfig()
+
+
+#: The detect2d section: ``backend`` (a registered name) and one sub-table per backend with options.
+Detect2DConfig = create_model(
+    "Detect2DConfig",
+    __base__=Detect2DKeys,
+    __doc__="The detect2d section: ``backend`` picks a registered backend; ``[detect2d.<backend>]`` holds its options.",
+    backend=(Literal[tuple(backends())], "simulated"),
+    **{name: (b.config_type, b.config_type()) for name, b in backends().items() if b.config_type is not None},
+)
 
 
 def prompted_classes(config: Any) -> tuple[str, ...]:
@@ -64,18 +66,7 @@ def prompted_classes(config: Any) -> tuple[str, ...]:
 
 def setup(cfg: Detect2DConfig, config: Any, artifacts: dict[str, Path]) -> Detector2D:
     """Build the backend once per shard (loads the model / reads the detections file)."""
-    classes = prompted_classes(config)
-    if cfg.backend == "simulated":
-        return simulated_backend.SimulatedDetector(cfg.simulated, classes)
-    if cfg.backend == "hf":
-        from labelfactory.detectors.hf import HFDetector
-
-        return HFDetector(cfg.hf, classes, cfg.prompt_templates, cfg.caption_template, cfg.prompt_names)
-    if cfg.backend == "file":
-        return file_backend.FileDetector(file_backend.load_index(cfg.file), classes)
-    from labelfactory.data.adapters import make_adapter
-
-    return dataset_backend.DatasetDetector(make_adapter(config.dataset), classes)
+    return backends()[cfg.backend].build(cfg, prompted_classes(config), config)
 
 
 def run_frame(ctx: FrameContext) -> pa.Table:
@@ -87,29 +78,16 @@ def run_frame(ctx: FrameContext) -> pa.Table:
 
 
 def detector_metadata(cfg: Detect2DConfig) -> dict[str, str]:
-    """Key/values for each shard's schema metadata: ``detector``, ``simulated`` ("true" only for
-    the simulated backend) and backend details (noise knobs, model version, source file and its
-    unmatched-image count)."""
-    if cfg.backend == "simulated":
-        meta = simulated_backend.metadata(cfg.simulated)
-    elif cfg.backend == "hf":
-        from labelfactory.detectors import hf
-
-        meta = hf.metadata(cfg.hf)
-    elif cfg.backend == "file":
-        meta = file_backend.metadata(cfg.file)
-    else:
-        meta = dataset_backend.metadata("adapter annotations_2d")
+    """Key/values for each shard's schema metadata: ``backend``, ``nms_iou``, ``min_score`` and the
+    backend's own (``detector``, ``simulated`` = "true" only for simulated detections, details such
+    as noise knobs, model version, source file and its unmatched-image count)."""
+    meta = backends()[cfg.backend].metadata(cfg)
     return {"backend": cfg.backend, "nms_iou": str(cfg.nms_iou), "min_score": str(cfg.min_score), **meta}
 
 
 def external_inputs(cfg: Detect2DConfig) -> list[str]:
-    """Files the config points at: the imported detections (+ image map) or the model folder."""
-    if cfg.backend == "file":
-        return [p for p in (cfg.file.path, cfg.file.image_map) if p]
-    if cfg.backend == "hf" and cfg.hf.model_path:
-        return [cfg.hf.model_path]
-    return []
+    """Files the backend reads (imported detections + image map, the model folder), for freshness."""
+    return backends()[cfg.backend].external_inputs(cfg)
 
 
 STAGE = Stage(

@@ -14,8 +14,6 @@ error naming ``dataset.<key>``. Adding a dataset is one new module (plus its tes
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
 from dataclasses import dataclass
 from typing import Any, Callable, Literal, Protocol, runtime_checkable
 
@@ -23,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
 from labelfactory.classes import CategoryMap
 from labelfactory.data.frame import Frame
+from labelfactory.registry import collect
 
 #: the kind of a ``[dataset]`` section that names none.
 DEFAULT_KIND = "synthetic"
@@ -120,18 +119,7 @@ _KINDS: dict[str, AdapterKind] = {}
 def adapter_kinds() -> dict[str, AdapterKind]:
     """kind -> :class:`AdapterKind` for every ``ADAPTER`` defined in a module of :mod:`labelfactory.data`."""
     if not _KINDS:
-        import labelfactory.data as package
-
-        found: dict[str, AdapterKind] = {}
-        for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda m: m.name):
-            if info.ispkg or info.name.startswith("_"):
-                continue
-            spec = getattr(importlib.import_module(f"{package.__name__}.{info.name}"), "ADAPTER", None)
-            if isinstance(spec, AdapterKind):
-                if spec.kind in found:
-                    raise ValueError(f"dataset kind {spec.kind!r} is registered twice")
-                found[spec.kind] = spec
-        _KINDS.update(found)
+        _KINDS.update(collect("labelfactory.data", "ADAPTER", AdapterKind, lambda k: k.kind))
     return _KINDS
 
 

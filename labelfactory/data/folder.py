@@ -276,8 +276,4 @@ class FolderAdapter:
                        ids=np.array(ids, dtype=object), velocity=np.stack(velocity))
 
 
-def build(cfg: FolderConfig) -> FolderAdapter:
-    return FolderAdapter(cfg.root, cfg.cameras, cfg.max_frames)
-
-
-ADAPTER = AdapterKind("folder", FolderConfig, build, CategoryMap("folder"))
+ADAPTER = AdapterKind("folder", FolderConfig, lambda c: FolderAdapter(c.root, c.cameras, c.max_frames), CategoryMap("folder"))

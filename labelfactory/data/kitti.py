@@ -275,8 +275,4 @@ class KittiConfig(DatasetConfig):
     kind: Literal["kitti"] = "kitti"
 
 
-def build(cfg: KittiConfig) -> KittiAdapter:
-    return KittiAdapter(cfg.root, cfg.cameras, cfg.max_frames)
-
-
-ADAPTER = AdapterKind("kitti", KittiConfig, build, KITTI_CATEGORIES)
+ADAPTER = AdapterKind("kitti", KittiConfig, lambda c: KittiAdapter(c.root, c.cameras, c.max_frames), KITTI_CATEGORIES)

@@ -343,8 +343,5 @@ class NuScenesConfig(DatasetConfig):
     version: str = "v1.0-mini"
 
 
-def build(cfg: NuScenesConfig) -> NuScenesAdapter:
-    return NuScenesAdapter(cfg.root, cfg.version, cfg.cameras, cfg.max_frames)
-
-
-ADAPTER = AdapterKind("nuscenes", NuScenesConfig, build, NUSCENES_CATEGORIES)
+ADAPTER = AdapterKind("nuscenes", NuScenesConfig, lambda c: NuScenesAdapter(c.root, c.version, c.cameras, c.max_frames),
+                      NUSCENES_CATEGORIES)

@@ -250,12 +250,13 @@ class NuScenesInfoConfig(DatasetConfig):
     """``root``: the info file's folder."""
 
     kind: Literal["nuscenes-info"] = "nuscenes-info"
-    #: the mmdetection3d .pkl (absolute, or relative to ``root``); default: the single ``*.pkl`` under ``root``.
+    #: the mmdetection3d .pkl (absolute, or relative to ``root``); default: the single
+    #: ``*.pkl`` under ``root``.
     info_file: str = ""
 
 
-def build(cfg: NuScenesInfoConfig) -> NuScenesInfoAdapter:
-    return NuScenesInfoAdapter(cfg.root, cfg.info_file, cfg.cameras, cfg.max_frames)
+def _build(c: NuScenesInfoConfig) -> NuScenesInfoAdapter:
+    return NuScenesInfoAdapter(c.root, c.info_file, c.cameras, c.max_frames)
 
 
-ADAPTER = AdapterKind("nuscenes-info", NuScenesInfoConfig, build, NUSCENES_CATEGORIES)
+ADAPTER = AdapterKind("nuscenes-info", NuScenesInfoConfig, _build, NUSCENES_CATEGORIES)

@@ -10,8 +10,10 @@ from __future__ import annotations
 import numpy as np
 
 from labelfactory.classes import check_class
+from labelfactory.data.adapters import make_adapter
 from labelfactory.data.frame import Frame
 from labelfactory.detectors.base import Detections2D
+from labelfactory.detectors.registry import Backend
 from labelfactory.errors import DataError
 
 _KEYS = ("camera", "x1", "y1", "x2", "y2", "class_name")
@@ -60,3 +62,10 @@ class DatasetDetector:
 def metadata(dataset_kind: str) -> dict[str, str]:
     return {"detector": "dataset", "simulated": "false", "gt_derived": "true",
             "detector_note": f"2D boxes are the dataset's own annotations ({dataset_kind}), score 1.0"}
+
+
+def _build(section, classes: tuple[str, ...], config) -> DatasetDetector:
+    return DatasetDetector(make_adapter(config.dataset), classes)
+
+
+BACKEND = Backend("dataset", _build, lambda section: metadata("adapter annotations_2d"))

@@ -40,6 +40,7 @@ from pydantic import BaseModel, ConfigDict
 from labelfactory.data.frame import Frame
 from labelfactory.detectors.base import Detections2D, file_digest
 from labelfactory.detectors.formats import ClassResolver, ImageMap, read_coco, read_parquet, read_sam3
+from labelfactory.detectors.registry import Backend
 from labelfactory.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
@@ -221,3 +222,15 @@ def metadata(cfg: FileConfig) -> dict[str, str]:
         "detections_total": str(index.num_detections),
         "unmatched_images": str(len(index.unmatched)),
     }
+
+
+def _build(section, classes: tuple[str, ...], config) -> FileDetector:
+    return FileDetector(load_index(section.file), classes)
+
+
+def external_inputs(section) -> list[str]:
+    """The imported detections file (or folder) and its image map."""
+    return [p for p in (section.file.path, section.file.image_map) if p]
+
+
+BACKEND = Backend("file", _build, lambda section: metadata(section.file), FileConfig, external_inputs)

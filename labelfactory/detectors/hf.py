@@ -33,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from labelfactory.data.frame import Camera, Frame
 from labelfactory.detectors.base import Detections2D
 from labelfactory.detectors.prompts import Caption, QuerySet
+from labelfactory.detectors.registry import Backend
 from labelfactory.errors import ConfigError, DataError
 
 #: ``config.json`` ``model_type`` -> backend model type.
@@ -257,3 +258,15 @@ def metadata(cfg: HFConfig) -> dict[str, str]:
         "model_version": model_version(path),
         "transformers_version": str(hf_config.get("transformers_version", "")),
     }
+
+
+def _build(section, classes: tuple[str, ...], config) -> HFDetector:
+    return HFDetector(section.hf, classes, section.prompt_templates, section.caption_template, section.prompt_names)
+
+
+def external_inputs(section) -> list[str]:
+    """The model folder."""
+    return [section.hf.model_path] if section.hf.model_path else []
+
+
+BACKEND = Backend("hf", _build, lambda section: metadata(section.hf), HFConfig, external_inputs)

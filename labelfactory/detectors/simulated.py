@@ -52,6 +52,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from labelfactory.data.frame import Camera, Frame
 from labelfactory.detectors.base import Detections2D, stable_hash64
+from labelfactory.detectors.registry import Backend
 from labelfactory.geometry.boxes import transform_points
 from labelfactory.geometry.projection import box_to_image_rect
 
@@ -235,3 +236,10 @@ def metadata(cfg: SimulatedConfig) -> dict[str, str]:
                          "model, not the output of a real detector",
         "simulated_noise": json.dumps(cfg.model_dump(), sort_keys=True),
     }
+
+
+def _build(section, classes: tuple[str, ...], config) -> SimulatedDetector:
+    return SimulatedDetector(section.simulated, classes)
+
+
+BACKEND = Backend("simulated", _build, lambda section: metadata(section.simulated), SimulatedConfig)
