@@ -19,12 +19,14 @@ import numpy as np
 import pyarrow as pa
 from pydantic import Field
 
+from labelfactory.boxes import Boxes, object_array
 from labelfactory.config import Section
-from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.geometry.iou import bev_iou
 from labelfactory.geometry.nms import nms_bev
+from labelfactory.label_policy import seen_gt
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import LABELS
+from labelfactory.schemas.codecs import LABELS_CODEC, PROPOSALS_CODEC
 
 SOURCES = ("gbs", "local", "global")
 
@@ -40,31 +42,23 @@ class FuseConfig(Section):
     seen_gt_overlap: float = Field(default=0.1, ge=0.0, le=1.0)  # BEV IoU above which a pseudo label is dropped
 
 
-def _candidates(ctx: FrameContext, unseen: set[str], sources: list[str]) -> dict[str, np.ndarray]:
-    """Unseen-class proposals of every enabled source as columns (boxes (N,7), classes, scores, ...)."""
-    boxes, classes, scores, srcs, ids, parents = [], [], [], [], [], []
+def _candidates(ctx: FrameContext, unseen: set[str], sources: list[str]) -> Boxes:
+    """Unseen-class proposals of every enabled source, gbs rows first (fields ``classes``,
+    ``scores``, ``sources``, ``ids``, ``parents``)."""
+    parts = []
     if "gbs" in sources:
-        g = ctx.inputs["gbs"].to_pydict()
-        for i, cls in enumerate(g["class_name"]):
-            if cls in unseen:
-                boxes.append([g[c][i] for c in BOX_COLUMNS])
-                classes.append(cls), scores.append(g["score"][i]), srcs.append("gbs")
-                ids.append(g["proposal_id"][i]), parents.append([g["proposal_id"][i]])
+        g = PROPOSALS_CODEC.decode(ctx.inputs["gbs"], where=f"gbs rows of frame {ctx.frame_id}")
+        g = g[np.array([c in unseen for c in g.classes], dtype=bool)]
+        parts.append(Boxes(g.boxes, classes=g.classes, scores=g.scores, sources=object_array(["gbs"] * len(g)), ids=g.ids,
+                           parents=object_array([[p] for p in g.ids])))
     if "refine" in ctx.inputs:
-        r = ctx.inputs["refine"].to_pydict()
-        for i, cls in enumerate(r["class_name"]):
-            if cls in unseen and r["source"][i] in sources:
-                boxes.append([r[c][i] for c in BOX_COLUMNS])
-                classes.append(cls), scores.append(r["score"][i]), srcs.append(r["source"][i])
-                ids.append(r["label_id"][i]), parents.append(list(r["parents"][i] or []))
-    return {
-        "boxes": np.asarray(boxes, dtype=np.float64).reshape(-1, 7),
-        "classes": np.asarray(classes, dtype=object),
-        "scores": np.asarray(scores, dtype=np.float64),
-        "sources": np.asarray(srcs, dtype=object),
-        "ids": ids,
-        "parents": parents,
-    }
+        r = LABELS_CODEC.decode(ctx.inputs["refine"], where=f"refine rows of frame {ctx.frame_id}")
+        r = r[np.array([c in unseen and s in sources for c, s in zip(r.classes, r.sources)], dtype=bool)]
+        parts.append(Boxes(r.boxes, classes=r.classes, scores=r.scores, sources=r.sources, ids=r.ids,
+                           parents=object_array([list(p or []) for p in r.parents])))
+    if not parts:
+        return Boxes.empty(classes=object, scores=np.float64, sources=object, ids=object, parents=object)
+    return Boxes.cat(parts)
 
 
 def fuse_frame(ctx: FrameContext) -> pa.Table:
@@ -72,27 +66,25 @@ def fuse_frame(ctx: FrameContext) -> pa.Table:
     split = ctx.config.classes.split_obj()
     frame = ctx.frame
     cand = _candidates(ctx, set(split.unseen), cfg.sources)
-    weights = np.array([cfg.source_weights.get(s, 1.0) for s in cand["sources"]], dtype=np.float64)
-    calibrated = cand["scores"] * weights
+    weights = np.array([cfg.source_weights.get(s, 1.0) for s in cand.sources], dtype=np.float64)
+    calibrated = cand.scores * weights
     keep = np.flatnonzero(calibrated >= cfg.min_score)
     if len(keep):
-        kept = nms_bev(cand["boxes"][keep], calibrated[keep], cfg.nms_iou, mode=cfg.nms_mode)
+        kept = nms_bev(cand.boxes[keep], calibrated[keep], cfg.nms_iou, mode=cfg.nms_mode)
         keep = keep[kept]
-    seen_mask = np.array([split.is_seen(c) for c in frame.gt.classes], dtype=bool)
-    seen_gt = frame.gt.select(seen_mask)
-    if len(keep) and len(seen_gt):
-        overlap = bev_iou(cand["boxes"][keep], seen_gt.boxes).max(axis=1)
+    gt = seen_gt(frame, split, min_points=0)
+    if len(keep) and len(gt):
+        overlap = bev_iou(cand.boxes[keep], gt.boxes).max(axis=1)
         keep = keep[overlap <= cfg.seen_gt_overlap]
-    rows = []
-    for i in range(len(seen_gt)):
-        rows.append({"label_id": f"gt:{seen_gt.ids[i]}", "frame_id": frame.frame_id, "class_name": str(seen_gt.classes[i]),
-                     **{c: float(seen_gt.boxes[i, j]) for j, c in enumerate(BOX_COLUMNS)}, "score": 1.0, "source": "gt",
-                     "vx": float(seen_gt.velocity[i, 0]), "vy": float(seen_gt.velocity[i, 1]), "parents": [str(seen_gt.ids[i])]})
-    for k in keep:
-        rows.append({"label_id": f"pool:{cand['ids'][k]}", "frame_id": frame.frame_id, "class_name": str(cand["classes"][k]),
-                     **{c: float(cand["boxes"][k, j]) for j, c in enumerate(BOX_COLUMNS)}, "score": float(cand["scores"][k]),
-                     "source": str(cand["sources"][k]), "vx": float("nan"), "vy": float("nan"), "parents": cand["parents"][k]})
-    return pa.Table.from_pylist(rows, schema=LABELS)
+    pool = cand[keep]
+    rows = Boxes.cat([
+        Boxes(gt.boxes, ids=object_array([f"gt:{i}" for i in gt.ids]), classes=object_array([str(c) for c in gt.classes]),
+              scores=np.ones(len(gt)), sources=object_array(["gt"] * len(gt)), velocity=gt.velocity,
+              parents=object_array([[str(i)] for i in gt.ids])),
+        Boxes(pool.boxes, ids=object_array([f"pool:{i}" for i in pool.ids]), classes=pool.classes, scores=pool.scores,
+              sources=pool.sources, velocity=np.full((len(pool), 2), np.nan), parents=pool.parents),
+    ])
+    return LABELS_CODEC.encode(rows, frame_ids=frame.frame_id)
 
 
 STAGE = Stage(

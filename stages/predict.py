@@ -11,10 +11,11 @@ import pyarrow as pa
 from pydantic import Field
 
 from labelfactory.config import Section
-from labelfactory.learning import labels_table, load_artifact
 from labelfactory.models import InputSpec, collate, make_sample
+from labelfactory.models.checkpoint import load_artifact
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import LABELS
+from labelfactory.schemas.codecs import labels_table
 
 
 class PredictConfig(Section):

@@ -31,10 +31,12 @@ from pydantic import Field
 
 from labelfactory.classes import CLASS_INDEX, CLASSES
 from labelfactory.config import Section
-from labelfactory.learning import BoxSet, labels_table, load_artifact
+from labelfactory.boxes import Boxes
 from labelfactory.models import InputSpec, collate, make_local_queries, make_sample
+from labelfactory.models.checkpoint import load_artifact
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import LABELS
+from labelfactory.schemas.codecs import labels_table, read_boxes
 
 
 class RefineConfig(Section):
@@ -50,7 +52,7 @@ def setup(cfg: RefineConfig, config, artifacts):
     return teacher, InputSpec.for_teacher(teacher.cfg), unseen
 
 
-def local_rows(frame_id: str, proposals: BoxSet, refined, unseen: np.ndarray, cfg: RefineConfig) -> pa.Table:
+def local_rows(frame_id: str, proposals: Boxes, refined, unseen: np.ndarray, cfg: RefineConfig) -> pa.Table:
     keep = refined.in_range
     probs = refined.class_probs[keep]
     if cfg.local_class == "teacher":
@@ -73,7 +75,7 @@ def global_rows(frame_id: str, detections, unseen: np.ndarray, cfg: RefineConfig
                         [[] for _ in keep])
 
 
-def teacher_pass(teacher, spec, frame, proposals: BoxSet):
+def teacher_pass(teacher, spec, frame, proposals: Boxes):
     """One forward pass of the frozen ``teacher`` on ``frame`` with *all* its GBS ``proposals`` as
     local queries (the teacher was trained with every proposal of a frame as context): the frame's
     prediction (``.refined`` row-aligned with ``proposals``, ``.detections``)."""
@@ -84,7 +86,7 @@ def teacher_pass(teacher, spec, frame, proposals: BoxSet):
 def run_frame(ctx: FrameContext) -> pa.Table:
     cfg: RefineConfig = ctx.cfg
     teacher, spec, unseen = ctx.state
-    proposals = BoxSet.from_table(ctx.inputs["gbs"], source="gbs")
+    proposals = read_boxes(ctx.inputs["gbs"], source="gbs")
     pred = teacher_pass(teacher, spec, ctx.frame, proposals)  # only the unseen-class rows are written
     parts = [global_rows(ctx.frame_id, pred.detections, unseen, cfg)]
     is_unseen = np.isin(proposals.classes, [CLASSES[i] for i in unseen])

@@ -28,13 +28,14 @@ from pydantic import Field
 from labelfactory.config import Section, canonical_hash
 from labelfactory.data.frame import Frame
 from labelfactory.errors import StageError
-from labelfactory.learning import (
-    BoxSet, FrameBatches, HistoryLog, history_summary, is_train_frame, pseudo_labels, save_artifact, seen_gt,
-    tables_by_frame, training_schedule,
-)
+from labelfactory.boxes import Boxes
+from labelfactory.label_policy import is_train_frame, pseudo_labels, seen_gt, tables_by_frame
 from labelfactory.models import HeatmapProposals, InputSpec, StudentConfig, TrainConfig, build_model, make_sample, train
+from labelfactory.models.checkpoint import save_artifact
+from labelfactory.models.history import HistoryLog, history_summary
+from labelfactory.models.schedule import FrameBatches, training_schedule
 from labelfactory.runtime.stage import FitContext, Stage
-from labelfactory.stages.teacher_heatmaps import proposals_from_table
+from labelfactory.schemas.codecs import read_boxes
 
 #: The 2-core budget model: 128 x 128 BEV of 0.8 m over +-51.2 m, widths 16-32.
 BUDGET_MODEL = StudentConfig(pillar_channels=16, backbone_channels=32, head_channels=32)
@@ -77,14 +78,14 @@ def training_items(ctx: FitContext, cfg: StudentStageConfig, hpd: bool) -> list[
         if (source and frame.frame_id not in candidates) or (hpd and frame.frame_id not in heatmaps):
             continue  # failed upstream (recorded in _failures.parquet)
         gt = seen_gt(frame, split, cfg.min_gt_points)
-        pseudo = BoxSet.empty()
+        pseudo = Boxes.empty(classes=object)
         if source:
-            pseudo = pseudo_labels(BoxSet.from_table(candidates[frame.frame_id], source="gbs"), split,
+            pseudo = pseudo_labels(read_boxes(candidates[frame.frame_id], source="gbs"), split,
                                    cfg.pseudo_min_score, gt.boxes, cfg.max_seen_overlap)
         items.append(StudentItem(
             frame, np.concatenate([gt.boxes, pseudo.boxes]), [*map(str, gt.classes), *map(str, pseudo.classes)],
             np.concatenate([gt.velocity, np.full((len(pseudo), 2), np.nan)]),
-            proposals_from_table(heatmaps[frame.frame_id]) if hpd else None,
+            HeatmapProposals.from_table(heatmaps[frame.frame_id]) if hpd else None,
         ))
     if not items:
         raise StageError("no training frames for the student", where="holdout",

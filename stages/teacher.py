@@ -15,7 +15,7 @@ After training, the transfer probes' out-of-fold predictions on the training fra
 what of the local correction unseen classes get (:mod:`labelfactory.models.transfer`; recorded in
 ``model.json`` under ``transfer``).
 
-Unseen-class GT is never read (``learning.seen_gt``; a test pins it). ``model.unseen_classes``
+Unseen-class GT is never read (``label_policy.seen_gt``; a test pins it). ``model.unseen_classes``
 is set from ``classes`` (whatever the section says). Samples are decoded per step from the
 frame files; training checkpoints live in the fit work directory, so a killed run resumes
 exactly. Artifact: ``model.pt`` + ``model.json`` (classes, config hashes, frame counts, loss curve).
@@ -36,16 +36,18 @@ from labelfactory.config import Section, canonical_hash
 from labelfactory.data.frame import Frame
 from labelfactory.errors import StageError
 from labelfactory.geometry.boxes import normalize_yaw
-from labelfactory.learning import (
-    BoxSet, FrameBatches, HistoryLog, history_summary, is_train_frame, pseudo_labels, save_artifact, seen_gt,
-    tables_by_frame, training_schedule,
-)
+from labelfactory.boxes import Boxes
+from labelfactory.label_policy import is_train_frame, pseudo_labels, seen_gt, tables_by_frame
 from labelfactory.models import (
     InputSpec, LocalQueries, TeacherConfig, TrainConfig, build_model, collate, make_local_queries, make_sample, train,
 )
+from labelfactory.models.checkpoint import save_artifact
 from labelfactory.models.grid import BEVGrid
+from labelfactory.models.history import HistoryLog, history_summary
+from labelfactory.models.schedule import FrameBatches, training_schedule
 from labelfactory.models.transfer import OutOfFold, TransferCalibration, calibrate
 from labelfactory.runtime.stage import FitContext, Stage
+from labelfactory.schemas.codecs import read_boxes
 
 #: The 2-core budget model: 64 x 64 BEV of 1.6 m over +-51.2 m, 192 x 96 images, camera BEV +
 #: LiDAR occupancy (the factory has the LiDAR; box corrections need its geometry).
@@ -124,7 +126,7 @@ def jittered(gt_boxes: np.ndarray, jitter: LocalJitter, key: str) -> tuple[np.nd
     return out, src
 
 
-def local_queries(frame: Frame, proposals: BoxSet, matches, gt, jitter: LocalJitter | None = None,
+def local_queries(frame: Frame, proposals: Boxes, matches, gt, jitter: LocalJitter | None = None,
                   jitter_gt=None, seed: int = 0) -> LocalQueries:
     """Every GBS proposal of the frame as a local query — the same query set the frozen teacher sees
     in ``refine``, so DEC_phi's self-attention context is the same in training and inference — with
@@ -165,7 +167,7 @@ def training_items(ctx: FitContext, cfg: TeacherStageConfig) -> list[TeacherItem
             continue  # failed upstream (recorded in _failures.parquet)
         gt = seen_gt(frame, split, min_points=0)  # any matched seen GT box is a local target
         targets = gt.select(gt.num_points >= cfg.min_gt_points)
-        proposals = BoxSet.from_table(gbs[frame.frame_id], source="gbs")
+        proposals = read_boxes(gbs[frame.frame_id], source="gbs")
         pseudo = pseudo_labels(proposals, split, cfg.pseudo_min_score, targets.boxes, cfg.max_seen_overlap)
         items.append(TeacherItem(
             frame, np.concatenate([targets.boxes, pseudo.boxes]), [*map(str, targets.classes), *map(str, pseudo.classes)],

@@ -19,13 +19,13 @@ from labelfactory.errors import StageError
 from labelfactory.eval.boxes import EvalBoxes
 from labelfactory.eval.nuscenes import DetectionMetrics, evaluate
 from labelfactory.eval.tables import per_class_table, summary_table
-from labelfactory.geometry.boxes import BOX_COLUMNS, transform_points
+from labelfactory.geometry.boxes import transform_points
+from labelfactory.schemas.codecs import box_array
 from labelfactory.store.shards import read_stage
 
 
 def _boxes(tbl: pa.Table) -> np.ndarray:
-    return np.stack([tbl.column(c).to_numpy(zero_copy_only=False) for c in BOX_COLUMNS], axis=1).astype(np.float64) \
-        if tbl.num_rows else np.zeros((0, 7))
+    return box_array(tbl) if tbl.num_rows else np.zeros((0, 7))
 
 
 def _ego(tbl: pa.Table, lidar2ego: dict[str, np.ndarray]) -> np.ndarray:

@@ -37,6 +37,7 @@ from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.report import proposal_report
 from labelfactory.report.model import ProposalReport
 from labelfactory.schemas import LABELS
+from labelfactory.schemas.codecs import box_array, read_boxes
 from labelfactory.store.shards import read_stage
 
 #: Pool sources in report order.
@@ -72,16 +73,12 @@ def pool_sources(run_dir: Path, split: Split) -> dict[str, pa.Table]:
     return {k: t.filter(pc.is_in(t["class_name"], unseen)) for k, t in tables.items()}
 
 
-def _boxes(tbl: pa.Table) -> np.ndarray:
-    return np.stack([tbl.column(c).to_numpy(zero_copy_only=False) for c in BOX_COLUMNS], axis=1).astype(np.float64)
-
-
 def paired_refinement(gbs: pa.Table, local: pa.Table, gt: pa.Table, frames: list[str]) -> dict:
     """Errors of GBS boxes and of their local refinements against the same GT (see module doc)."""
     wanted = set(frames)
     g = gt.filter(pc.is_in(gt["frame_id"], pa.array(frames))).to_pandas() if gt.num_rows else None
     by_id = {pid: i for i, pid in enumerate(gbs.column("proposal_id").to_pylist())}
-    gbs_boxes, local_boxes = _boxes(gbs), _boxes(local)
+    gbs_boxes, local_boxes = box_array(gbs), box_array(local)
     pairs_before, pairs_after, pairs_gt, pairs_cls = [], [], [], []
     for k, (fid, cls, parents) in enumerate(zip(local.column("frame_id").to_pylist(), local.column("class_name").to_pylist(),
                                                 local.column("parents").to_pylist())):
@@ -142,8 +139,8 @@ def rectify_all_classes(run_dir: Path, frames_tbl: pa.Table, gbs: pa.Table, fram
     """The frozen teacher's local rectification of *every* GBS box of ``frames`` (``labels`` rows,
     source ``local``), seen classes included — ``refine`` writes unseen-class rows only. One
     forward pass per frame with refine's query set, so unseen rows equal refine's."""
-    from labelfactory.learning import BoxSet, load_artifact
     from labelfactory.models import InputSpec
+    from labelfactory.models.checkpoint import load_artifact
     from labelfactory.stages.refine import RefineConfig, local_rows, teacher_pass
 
     teacher = load_artifact({"teacher": run_dir / "teacher" / "artifact"}, "teacher", "teacher")
@@ -157,7 +154,7 @@ def rectify_all_classes(run_dir: Path, frames_tbl: pa.Table, gbs: pa.Table, fram
         t = gbs.filter(pc.equal(gbs["frame_id"], row["frame_id"]))
         if t.num_rows == 0:
             continue
-        proposals = BoxSet.from_table(t, source="gbs")
+        proposals = read_boxes(t, source="gbs")
         pred = teacher_pass(teacher, spec, frame_from_row(row), proposals)
         parts.append(local_rows(row["frame_id"], proposals, pred.refined, every_class, RefineConfig()))
     return pa.concat_tables(parts) if parts else LABELS.empty_table()

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import torch
 
+from labelfactory.boxes import Boxes
 from labelfactory.classes import CLASS_INDEX, check_class
 from labelfactory.data.frame import Camera, Frame
 from labelfactory.data.lidar import lidar_format as get_lidar_format
@@ -55,20 +56,16 @@ class InputSpec:
         return cls(cfg.grid, None, True, cfg.max_points)
 
 
-@dataclass
-class LocalQueries:
-    """Teacher local-stream inputs of one frame: GBS ``boxes`` (M, 7) with class indices ``labels`` (M,),
-    and for training the matched seen GT: ``target_boxes`` (M, 7), ``target_labels`` (M,) (-1 where
-    unmatched) and ``matched`` (M,) bool."""
+class LocalQueries(Boxes):
+    """Teacher local-stream inputs of one frame (a :class:`~labelfactory.boxes.Boxes`): GBS ``boxes``
+    (M, 7) with class indices ``labels`` (M,), and for training the matched seen GT: ``target_boxes``
+    (M, 7), ``target_labels`` (M,) (-1 where unmatched) and ``matched`` (M,) bool."""
 
-    boxes: np.ndarray
-    labels: np.ndarray
-    target_boxes: np.ndarray
-    target_labels: np.ndarray
-    matched: np.ndarray
+    __slots__ = ()
 
-    def __len__(self) -> int:
-        return int(self.boxes.shape[0])
+    def __init__(self, boxes: np.ndarray, labels: np.ndarray, target_boxes: np.ndarray, target_labels: np.ndarray,
+                 matched: np.ndarray):
+        super().__init__(boxes, labels=labels, target_boxes=target_boxes, target_labels=target_labels, matched=matched)
 
 
 @dataclass

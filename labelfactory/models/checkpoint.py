@@ -3,13 +3,16 @@
 A *model file* holds ``{"format", "kind", "config", "state_dict"}`` and rebuilds the model without the
 code that trained it (:func:`load_model`). A *training checkpoint* (``ckpt-<step>.pt`` in a work
 directory) also holds the optimizer state, the torch RNG state and the completed step count, so that
-resuming continues exactly where the run stopped. Every file is written to a temp name and renamed
+resuming continues exactly where the run stopped. A fit stage's *artifact* is a folder with the
+model file ``model.pt`` and ``model.json`` (what the stage reports about the training)
+(:func:`save_artifact` / :func:`load_artifact`). Every file is written to a temp name and renamed
 into place (:func:`labelfactory.store.atomic.atomic_path`); unreadable checkpoints are skipped when
 resuming, falling back to the previous good one.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 from pathlib import Path
@@ -17,6 +20,7 @@ from typing import Any
 
 import torch
 
+from labelfactory.config import canonical_hash
 from labelfactory.errors import StageError
 from labelfactory.models.config import StudentConfig, TeacherConfig
 from labelfactory.models.student import CenterPointStudent
@@ -28,6 +32,8 @@ log = logging.getLogger(__name__)
 MODEL_FORMAT = "labelfactory-model-v1"
 CHECKPOINT_FORMAT = "labelfactory-train-v1"
 _CKPT_RE = re.compile(r"^ckpt-(\d{8})\.pt$")
+MODEL_FILE = "model.pt"
+INFO_FILE = "model.json"
 
 Model = BEVTeacher | CenterPointStudent
 _KINDS: dict[str, tuple[type, type]] = {
@@ -87,6 +93,28 @@ def load_model(path: str | Path) -> Model:
     except RuntimeError as exc:
         raise StageError(f"model weights do not fit its config: {exc}", where=path, fix="rerun the training stage") from None
     return model.eval()
+
+
+def save_artifact(out_dir: str | Path, model: Model, info: dict) -> Path:
+    """Write ``model.pt`` and ``model.json`` (``info`` + the model's kind and config hash)."""
+    out_dir = Path(out_dir)
+    path = save_model(model, out_dir / MODEL_FILE)
+    config = model.cfg.model_dump(mode="json")
+    meta = {"kind": model.kind, "model_config_hash": canonical_hash(config), **info}
+    (out_dir / INFO_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True, default=float) + "\n")
+    return path
+
+
+def load_artifact(artifacts: dict[str, Path], stage: str, kind: str) -> Model:
+    """The model of upstream fit stage ``stage`` (its ``model.pt``), checked to be a ``kind``."""
+    if stage not in artifacts:
+        raise StageError(f"no artifact of stage {stage!r} among the inputs", where=stage,
+                         fix=f"declare {stage!r} in the stage's inputs")
+    path = Path(artifacts[stage]) / MODEL_FILE
+    model = load_model(path)
+    if model.kind != kind:
+        raise StageError(f"expected a {kind} model, found a {model.kind}", where=path, fix=f"rerun the {stage} stage")
+    return model
 
 
 def checkpoint_path(work_dir: str | Path, step: int) -> Path:

@@ -1,38 +1,37 @@
-"""Per-frame prediction containers (numpy) returned by the teacher's and the student's inference."""
+"""Per-frame prediction records (numpy) of the teacher's and the student's inference.
+
+Both are :class:`~labelfactory.boxes.Boxes` (``boxes`` (N, 7) float64 in the box convention of
+:mod:`labelfactory.geometry.boxes`) with a fixed set of fields and a positional constructor;
+selection (``d[mask]``, ``d.select(mask)``) and ``cat`` keep the type.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from labelfactory.boxes import Boxes
 from labelfactory.classes import CLASSES
 
 
-@dataclass
-class Detections:
-    """Detected boxes of one frame.
-
-    ``boxes`` (N, 7) float64 in the box convention; ``scores`` (N,) float32 in [0, 1]; ``labels`` (N,)
-    int64 indices into :data:`CLASSES`; ``class_probs`` (N, C) float32 per-class probabilities;
-    ``velocity`` (N, 2) m/s (NaN when the model does not predict it).
-    """
-
-    boxes: np.ndarray
-    scores: np.ndarray
-    labels: np.ndarray
-    class_probs: np.ndarray
-    velocity: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.boxes.shape[0])
+class _ClassIndexed(Boxes):
+    __slots__ = ()
 
     @property
     def class_names(self) -> list[str]:
+        """Names of ``labels`` (indices into :data:`CLASSES`)."""
         return [CLASSES[i] for i in self.labels.tolist()]
 
-    def select(self, mask: np.ndarray) -> "Detections":
-        return Detections(self.boxes[mask], self.scores[mask], self.labels[mask], self.class_probs[mask], self.velocity[mask])
+
+class Detections(_ClassIndexed):
+    """Detected boxes of one frame: ``scores`` (N,) float32 in [0, 1]; ``labels`` (N,) int64 indices
+    into :data:`CLASSES`; ``class_probs`` (N, C) float32 per-class probabilities; ``velocity`` (N, 2)
+    m/s (NaN when the model does not predict it)."""
+
+    __slots__ = ()
+
+    def __init__(self, boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, class_probs: np.ndarray,
+                 velocity: np.ndarray):
+        super().__init__(boxes, scores=scores, labels=labels, class_probs=class_probs, velocity=velocity)
 
     @classmethod
     def empty(cls, num_classes: int = len(CLASSES)) -> "Detections":
@@ -40,8 +39,7 @@ class Detections:
                    np.zeros((0, 2)))
 
 
-@dataclass
-class RefinedBoxes:
+class RefinedBoxes(_ClassIndexed):
     """Teacher local-stream output for one frame's proposals, row-aligned with its input boxes.
 
     ``boxes`` (M, 7) refined boxes; ``class_probs`` (M, C) float32; ``scores`` (M,) the probability of
@@ -50,18 +48,8 @@ class RefinedBoxes:
     returned unchanged with score 0 and zero probabilities.
     """
 
-    boxes: np.ndarray
-    scores: np.ndarray
-    labels: np.ndarray
-    class_probs: np.ndarray
-    in_range: np.ndarray
+    __slots__ = ()
 
-    def __len__(self) -> int:
-        return int(self.boxes.shape[0])
-
-    @property
-    def class_names(self) -> list[str]:
-        return [CLASSES[i] for i in self.labels.tolist()]
-
-    def select(self, mask: np.ndarray) -> "RefinedBoxes":
-        return RefinedBoxes(self.boxes[mask], self.scores[mask], self.labels[mask], self.class_probs[mask], self.in_range[mask])
+    def __init__(self, boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, class_probs: np.ndarray,
+                 in_range: np.ndarray):
+        super().__init__(boxes, scores=scores, labels=labels, class_probs=class_probs, in_range=in_range)

@@ -17,10 +17,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pyarrow as pa
 import torch
 
 from labelfactory.models.grid import BEVGrid
 from labelfactory.models.heatmap import gather_cells, topk_peaks
+from labelfactory.schemas.codecs import heatmap_proposals_from_table, heatmap_proposals_table
 
 
 @dataclass
@@ -56,6 +58,18 @@ class HeatmapProposals:
             torch.as_tensor(np.asarray(labels, np.int64)).reshape(-1),
             torch.as_tensor(np.asarray(scores, np.float32)).reshape(-1),
         )
+
+    def to_table(self, frame_id: str, min_score: float = 0.0) -> pa.Table:
+        """Rows of ``schemas.HEATMAP_PROPOSALS`` of the proposals scoring above ``min_score``."""
+        arrays = self.to_numpy()
+        keep = arrays["scores"] > min_score
+        return heatmap_proposals_table(frame_id, arrays["centers"][keep], arrays["probs"][keep], arrays["labels"][keep],
+                                       arrays["scores"][keep])
+
+    @classmethod
+    def from_table(cls, tbl: pa.Table, where: str = "") -> "HeatmapProposals":
+        """One frame's ``schemas.HEATMAP_PROPOSALS`` rows (inverse of :meth:`to_table`)."""
+        return cls.from_numpy(**heatmap_proposals_from_table(tbl, where))
 
 
 def extract_proposals(

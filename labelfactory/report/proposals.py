@@ -37,6 +37,7 @@ from labelfactory.eval.matching import SampleIndex, center_distance, match
 from labelfactory.eval.nuscenes import angle_diff, calc_ap, metric_data_from_matching, tp_errors
 from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.report.model import ClassQuality, ExampleFrame, GroupQuality, ProposalReport
+from labelfactory.schemas.codecs import box_array
 
 CENTER_THS: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
 IOU_THS: tuple[float, ...] = (0.25, 0.5)
@@ -281,8 +282,7 @@ def _check_columns(table: pa.Table, required: tuple[str, ...], what: str) -> Non
 def _columns(table: pa.Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     frame = np.asarray(table.column("frame_id").to_pylist(), dtype=object).astype(str)
     name = np.asarray(table.column("class_name").to_pylist(), dtype=object).astype(str)
-    boxes = np.stack([table.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in BOX_COLUMNS], axis=1)
-    return frame, name, boxes.reshape(-1, len(BOX_COLUMNS))
+    return frame, name, box_array(table)
 
 
 def _sources(table: pa.Table) -> np.ndarray:

@@ -18,6 +18,7 @@ import pyarrow.compute as pc
 from labelfactory.data.frame import Frame
 from labelfactory.errors import SchemaError
 from labelfactory.geometry.boxes import BOX_COLUMNS
+from labelfactory.schemas.codecs import box_array
 from labelfactory.viz.bev import render_bev
 from labelfactory.viz.camera import render_cameras
 
@@ -34,8 +35,7 @@ def table_boxes(
     if missing:
         raise SchemaError(f"missing columns {missing} (has {table.column_names})", where=where,
                           fix="pass a table in schemas.LABELS or schemas.PROPOSALS")
-    boxes = np.stack([table.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in BOX_COLUMNS], axis=1)
-    boxes = boxes.reshape(-1, len(BOX_COLUMNS))
+    boxes = box_array(table)
     classes = np.asarray(table.column("class_name").to_pylist(), dtype=object)
     for col in ("source", "method"):
         if col in table.column_names:

@@ -6,12 +6,11 @@ import numpy as np
 import pyarrow.compute as pc
 
 from labelfactory.classes import CLASS_INDEX, CLASSES
-from labelfactory.learning import BoxSet
+from labelfactory.boxes import Boxes
 from labelfactory.models import RefinedBoxes
 from labelfactory.models.detections import Detections
 from labelfactory.schemas import HEATMAP_PROPOSALS, LABELS
 from labelfactory.stages.refine import RefineConfig, global_rows, local_rows
-from labelfactory.stages.teacher_heatmaps import proposals_from_table, proposals_table
 from labelfactory.store.shards import read_stage
 from labelfactory.models import HeatmapProposals
 
@@ -51,8 +50,8 @@ def _refined(probs, in_range):
 
 def _boxset(scores):
     n = len(scores)
-    return BoxSet(np.zeros((n, 7)), np.array(["truck", "bus", "truck"][:n], object), np.asarray(scores, float),
-                  np.array([f"p{i}" for i in range(n)], object), np.full(n, "gbs", object))
+    return Boxes(np.zeros((n, 7)), classes=np.array(["truck", "bus", "truck"][:n], object), scores=np.asarray(scores, float),
+                 ids=np.array([f"p{i}" for i in range(n)], object), sources=np.full(n, "gbs", object))
 
 
 def test_local_rows_class_and_score_options():
@@ -88,9 +87,9 @@ def test_heatmap_proposals_round_trip_and_stage_rows(chain_run):
     probs = rng.uniform(0, 1, (5, len(CLASSES))).astype(np.float32)
     labels = probs.argmax(axis=1)
     props = HeatmapProposals.from_numpy(rng.uniform(-10, 10, (5, 2)), probs, labels, probs.max(axis=1))
-    tbl = proposals_table("f0", props)
+    tbl = props.to_table("f0")
     assert tbl.schema.equals(HEATMAP_PROPOSALS)
-    back = proposals_from_table(tbl)
+    back = HeatmapProposals.from_table(tbl)
     for key, value in props.to_numpy().items():
         np.testing.assert_allclose(back.to_numpy()[key], value, rtol=1e-6, atol=1e-6)
     rows = read_stage(run_dir / "teacher_heatmaps")
@@ -99,5 +98,5 @@ def test_heatmap_proposals_round_trip_and_stage_rows(chain_run):
     for f in rows["frame_id"].to_pylist():
         per_frame[f] += 1
     assert set(per_frame) == set(frames) and max(per_frame.values()) <= cfg.teacher_heatmaps.k
-    arr = proposals_from_table(rows)
+    arr = HeatmapProposals.from_table(rows)
     np.testing.assert_allclose(arr.probs.numpy()[np.arange(len(arr)), arr.labels.numpy()], arr.scores.numpy(), rtol=1e-6)

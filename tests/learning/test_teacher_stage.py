@@ -12,9 +12,9 @@ import torch
 
 import labelfactory.stages.teacher as teacher_stage
 from labelfactory.classes import CLASSES, get_split
-from labelfactory.learning import BoxSet
 from labelfactory.models import load_model
 from labelfactory.schemas import MATCHES, PROPOSALS
+from labelfactory.schemas.codecs import read_boxes
 from tests.learning.conftest import fit_context, link_run, run_through
 from tests.stages.helpers import frame
 
@@ -25,7 +25,7 @@ def _proposals(boxes, classes):
     rows = [{"proposal_id": f"p{i}", "frame_id": "f0", "det_id": f"d{i}", "camera": "CAM_FRONT", "class_name": c,
              **dict(zip("x y z l w h yaw".split(), b)), "score": 0.5, "score_2d": 0.9, "score_geo": 0.5, "num_points": 9,
              "method": "gbs:default"} for i, (b, c) in enumerate(zip(boxes, classes))]
-    return BoxSet.from_table(pa.Table.from_pylist(rows, schema=PROPOSALS))
+    return read_boxes(pa.Table.from_pylist(rows, schema=PROPOSALS))
 
 
 def _matches(pairs):
