@@ -24,7 +24,7 @@ import torch
 from labelfactory.data.adapters import DatasetConfig, make_adapter
 from labelfactory.data.synthetic import generate
 from labelfactory.models import (
-    InputSpec, StudentConfig, TeacherConfig, build_model, collate, make_local_queries, make_sample,
+    InputSpec, StudentConfig, TeacherConfig, build_model, collate, detect, make_local_queries, make_sample, predict,
 )
 from labelfactory.stages.student import BUDGET_MODEL as STUDENT_BUDGET
 from labelfactory.stages.teacher import BUDGET_MODEL as TEACHER_BUDGET
@@ -59,7 +59,7 @@ def bench(cfg, make_batch, frames, batch: int, repeat: int) -> dict:
     model.eval()
     t0 = time.perf_counter()
     one = make_batch(cfg, frames[:1])
-    model.predict(one) if model.kind == "teacher" else model.detect(one)
+    predict(model, one) if model.kind == "teacher" else detect(model, one)
     infer = time.perf_counter() - t0
     return {"params_m": sum(p.numel() for p in model.parameters()) / 1e6, "step": statistics.median(times[1:]), "infer": infer}
 

@@ -11,7 +11,7 @@ import pyarrow as pa
 from pydantic import Field
 
 from labelfactory.config import Section
-from labelfactory.models import InputSpec, collate, make_sample
+from labelfactory.models import InputSpec, collate, detect, make_sample
 from labelfactory.models.checkpoint import load_artifact
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import LABELS
@@ -29,7 +29,7 @@ def setup(cfg: PredictConfig, config, artifacts):
 
 def run_frame(ctx: FrameContext) -> pa.Table:
     student, spec = ctx.state
-    det = student.detect(collate([make_sample(ctx.frame, spec)]), score_threshold=ctx.cfg.score_threshold)[0]
+    det = detect(student, collate([make_sample(ctx.frame, spec)]), score_threshold=ctx.cfg.score_threshold)[0]
     return labels_table(ctx.frame_id, det.boxes, det.class_names, det.scores, "student",
                         [f"student:{ctx.frame_id}:{k}" for k in range(len(det))], [[] for _ in range(len(det))],
                         velocity=det.velocity)

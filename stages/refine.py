@@ -32,7 +32,7 @@ from pydantic import Field
 from labelfactory.classes import CLASS_INDEX, CLASSES
 from labelfactory.config import Section
 from labelfactory.boxes import Boxes
-from labelfactory.models import InputSpec, collate, make_local_queries, make_sample
+from labelfactory.models import InputSpec, collate, make_local_queries, make_sample, predict
 from labelfactory.models.checkpoint import load_artifact
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import LABELS
@@ -80,7 +80,7 @@ def teacher_pass(teacher, spec, frame, proposals: Boxes):
     local queries (the teacher was trained with every proposal of a frame as context): the frame's
     prediction (``.refined`` row-aligned with ``proposals``, ``.detections``)."""
     queries = make_local_queries(proposals.boxes, list(proposals.classes), where=f"frame {frame.frame_id}")
-    return teacher.predict(collate([make_sample(frame, spec, local=queries)]))[0]
+    return predict(teacher, collate([make_sample(frame, spec, local=queries)]))[0]
 
 
 def run_frame(ctx: FrameContext) -> pa.Table:

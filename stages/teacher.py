@@ -45,6 +45,7 @@ from labelfactory.models.checkpoint import save_artifact
 from labelfactory.models.grid import BEVGrid
 from labelfactory.models.history import HistoryLog, history_summary
 from labelfactory.models.schedule import FrameBatches, training_schedule
+from labelfactory.models.teacher_decode import out_of_fold
 from labelfactory.models.transfer import OutOfFold, TransferCalibration, calibrate
 from labelfactory.runtime.stage import FitContext, Stage
 from labelfactory.schemas.codecs import read_boxes
@@ -215,7 +216,7 @@ def transfer_calibration(model, items: list[TeacherItem], build, frames_per_batc
     parts = []
     starts = range(0, len(items), frames_per_batch)
     for start in track(starts, "teacher: transfer calibration", disable=not sys.stderr.isatty(), console=Console(stderr=True)):
-        parts.append(model.out_of_fold(collate([build(it) for it in items[start:start + frames_per_batch]])))
+        parts.append(out_of_fold(model, collate([build(it) for it in items[start:start + frames_per_batch]])))
     return calibrate(OutOfFold.concat(parts), model.cfg.max_log_scale)
 
 

@@ -14,7 +14,7 @@ import pyarrow as pa
 from pydantic import Field
 
 from labelfactory.config import Section
-from labelfactory.models import InputSpec, collate, make_sample
+from labelfactory.models import InputSpec, collate, make_sample, predict
 from labelfactory.models.checkpoint import load_artifact
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import HEATMAP_PROPOSALS
@@ -35,7 +35,7 @@ def setup(cfg: TeacherHeatmapsConfig, config, artifacts):
 def run_frame(ctx: FrameContext) -> pa.Table:
     cfg: TeacherHeatmapsConfig = ctx.cfg
     teacher, spec = ctx.state
-    pred = teacher.predict(collate([make_sample(ctx.frame, spec)]), num_proposals=cfg.k)[0]
+    pred = predict(teacher, collate([make_sample(ctx.frame, spec)]), num_proposals=cfg.k)[0]
     return pred.proposals.to_table(ctx.frame_id, cfg.min_score)
 
 

@@ -12,7 +12,8 @@ Typical use (stage code)::
     teacher = build_model(cfg, seed=0)
     train(teacher, batches, TrainConfig(steps=500), work_dir=ctx.work_dir, progress=True)
     save_model(teacher, ctx.out_dir / "teacher.pt")
-    predictions = load_model(path).predict(batch)   # per frame: refined, detections, proposals
+    predictions = predict(load_model(path), batch)   # per frame: refined, detections, proposals
+    detections = detect(student, batch)              # the student's boxes
 """
 
 from labelfactory.models.batch import Batch, FrameSample, InputSpec, LocalQueries, collate, make_local_queries, make_sample
@@ -22,12 +23,14 @@ from labelfactory.models.detections import Detections, RefinedBoxes
 from labelfactory.models.grid import BEVGrid
 from labelfactory.models.hpd import HeatmapProposals, hpd_loss
 from labelfactory.models.student import CenterPointStudent
-from labelfactory.models.teacher import BEVTeacher, TeacherPrediction
+from labelfactory.models.student_decode import detect
+from labelfactory.models.teacher import BEVTeacher
+from labelfactory.models.teacher_decode import TeacherPrediction, out_of_fold, predict
 from labelfactory.models.train import TrainResult, train
 
 __all__ = [
     "BEVGrid", "BEVTeacher", "Batch", "CenterPointStudent", "Detections", "FrameSample", "HPDConfig", "HeatmapProposals",
     "InputSpec", "LocalQueries", "RefinedBoxes", "StudentConfig", "TeacherConfig", "TeacherPrediction", "TrainConfig",
-    "TrainResult", "build_model", "collate", "hpd_loss", "load_model", "make_local_queries", "make_sample", "save_model",
-    "train",
+    "TrainResult", "build_model", "collate", "detect", "hpd_loss", "load_model", "make_local_queries", "make_sample",
+    "out_of_fold", "predict", "save_model", "train",
 ]

@@ -42,10 +42,17 @@ def size_iou(sizes_a: np.ndarray, sizes_b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(union, 1e-12)
 
 
+def _host(values: torch.Tensor | np.ndarray, dtype) -> np.ndarray:
+    """A host array of ``values`` (a tensor is detached and copied off its device)."""
+    if isinstance(values, torch.Tensor):
+        values = values.detach().cpu().numpy()
+    return np.asarray(values, dtype=dtype)
+
+
 def matching_cost(
     pred_logits: torch.Tensor,
-    pred_boxes: np.ndarray,
-    query_labels: np.ndarray,
+    pred_boxes: torch.Tensor | np.ndarray,
+    query_labels: torch.Tensor | np.ndarray,
     gt_boxes: np.ndarray,
     gt_labels: np.ndarray,
     extent: tuple[float, float],
@@ -55,11 +62,12 @@ def matching_cost(
 
     ``pred_logits`` (Q, C) class logits; ``pred_boxes`` (Q, 7) decoded boxes; ``query_labels`` (Q,) the
     class each query stands for; ``gt_boxes`` (G, 7), ``gt_labels`` (G,); ``extent`` (x, y) metres of the
-    BEV range used to normalise centre distances.
+    BEV range used to normalise centre distances. The solver runs on the host: tensors are read
+    there (detached) and the cost is a host array.
     """
-    q_lab = np.asarray(query_labels, dtype=np.int64).reshape(-1)
+    q_lab = _host(query_labels, np.int64).reshape(-1)
     g_lab = np.asarray(gt_labels, dtype=np.int64).reshape(-1)
-    pb = np.asarray(pred_boxes, dtype=np.float64).reshape(-1, 7)
+    pb = _host(pred_boxes, np.float64).reshape(-1, 7)
     gb = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 7)
     if q_lab.shape[0] == 0 or g_lab.shape[0] == 0:
         return np.zeros((q_lab.shape[0], g_lab.shape[0]))

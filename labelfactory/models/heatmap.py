@@ -9,8 +9,8 @@ Conventions follow OpenPCDet's ``CenterHead`` / ``centernet_utils`` (see
   centre, so the peak is exactly 1 there;
 * the loss is CornerNet's focal loss (alpha 2, beta 4) on ``clamp(sigmoid(logit), 1e-4, 1 - 1e-4)``.
 
-Regression targets are ``CENTER_CODE`` = ``(off_x, off_y, z, log l, log w, log h, sin yaw, cos yaw[, vx,
-vy])`` where ``off`` is the centre's offset in cells from its integer cell (CenterPoint's order up to
+Regression targets are :mod:`labelfactory.models.box_coder`'s ``CENTER_CODE`` = ``(off_x, off_y, z,
+log l, log w, log h, sin yaw, cos yaw[, vx, vy])`` where ``off`` is the centre's offset in cells from its integer cell (CenterPoint's order up to
 velocity, which comes last here).
 """
 
@@ -24,8 +24,7 @@ import torch.nn.functional as F
 
 from labelfactory.models.grid import BEVGrid
 
-#: Names of the regression channels of a CenterPoint target, in order.
-CENTER_CODE: tuple[str, ...] = ("off_x", "off_y", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw")
+#: Velocity channels appended to :data:`~labelfactory.models.box_coder.CENTER_CODE` (m/s).
 VELOCITY_CODE: tuple[str, ...] = ("vx", "vy")
 #: Probability clamp of OpenPCDet's ``_sigmoid``.
 PROB_EPS = 1e-4
@@ -98,7 +97,8 @@ class CenterTargets:
 
     ``heatmap`` (C, H, W) float32 in [0, 1]; ``ind`` (N,) int64 flat cell index ``iy*W + ix`` of every
     in-range box; ``labels`` (N,) class index; ``box_code`` (N, D) regression targets in
-    :data:`CENTER_CODE` order (plus velocity when requested); ``code_mask`` (N, D) 1 where the target is
+    :data:`~labelfactory.models.box_coder.CENTER_CODE` order (plus velocity when requested);
+    ``code_mask`` (N, D) 1 where the target is
     known (velocity entries are 0 where the velocity is NaN); ``keep`` (N_in,) bool: which input boxes
     lie inside the grid and became targets.
     """

@@ -6,6 +6,8 @@ of the teacher's decoder (TransFusion style, algorithms.md §5.3) and the studen
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 
@@ -65,3 +67,11 @@ def masked_smooth_l1(
     if code_weight is not None:
         err = err * code_weight
     return err.sum()
+
+
+class LossResult(NamedTuple):
+    """A model's training loss: the ``total`` to back-propagate and its named ``parts`` (detached
+    0-dim tensors, or host numbers such as match counts), for logging. Unpacks as ``total, parts``."""
+
+    total: torch.Tensor
+    parts: dict[str, torch.Tensor | float]

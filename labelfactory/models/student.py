@@ -2,38 +2,27 @@
 
 Dynamic PointPillars features scattered to the BEV grid, a BEV U-Net backbone and a CenterPoint head:
 per-class centre heatmaps (Gaussian targets, focal loss) and a dense regression of
-:data:`~labelfactory.models.heatmap.CENTER_CODE` (centre offset in cells, z, log size, sin/cos yaw),
+:data:`~labelfactory.models.box_coder.CENTER_CODE` (centre offset in cells, z, log size, sin/cos yaw),
 plus velocity when ``with_velocity`` (supervised only where the label has one). Trained on the label
 pool; unseen-class heatmap channels are weighted by ``unseen_cls_weight``; optional Heatmap Proposal
 Distillation from the teacher's proposals (``cfg.hpd``). Decoding: top-K peaks (3x3 max-pool), score
-threshold, class-aware rotated-BEV NMS.
+threshold, class-aware rotated-BEV NMS (:mod:`labelfactory.models.student_decode`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import nn
 
-from labelfactory.geometry.nms import class_aware_nms
 from labelfactory.models.batch import Batch
+from labelfactory.models.box_coder import CENTER_CODE
 from labelfactory.models.config import StudentConfig
-from labelfactory.models.detections import Detections
 from labelfactory.models.encoders import BEVUNet, PillarEncoder, conv_block
-from labelfactory.models.heatmap import (
-    CENTER_CODE,
-    PRIOR_BIAS,
-    VELOCITY_CODE,
-    build_center_targets,
-    gather_cells,
-    heatmap_focal_loss,
-    topk_peaks,
-)
-from labelfactory.models.hpd import HeatmapProposals, extract_proposals, hpd_loss
-from labelfactory.models.inference import eval_forward
-from labelfactory.models.losses import masked_l1
+from labelfactory.models.heatmap import PRIOR_BIAS, VELOCITY_CODE, build_center_targets, heatmap_focal_loss
+from labelfactory.models.hpd import extract_proposals, hpd_loss
+from labelfactory.models.losses import LossResult, masked_l1
 
 
 @dataclass
@@ -43,7 +32,8 @@ class StudentOutput:
 
 
 class CenterPointStudent(nn.Module):
-    """The student. ``forward(batch) -> StudentOutput``; ``training_loss(batch, step)``; ``detect(batch)``."""
+    """The student. ``forward(batch) -> StudentOutput``; ``training_loss(batch, step) -> LossResult``
+    (decoding: :func:`labelfactory.models.student_decode.detect`)."""
 
     kind = "student"
 
@@ -71,8 +61,9 @@ class CenterPointStudent(nn.Module):
 
     # ------------------------------------------------------------------ training
 
-    def training_loss(self, batch: Batch, step: int = 0) -> tuple[torch.Tensor, dict[str, float]]:
-        """Heatmap focal + 0.25 x masked L1 regression (+ HPD when ``cfg.hpd.active(step)``)."""
+    def training_loss(self, batch: Batch, step: int = 0) -> LossResult:
+        """Heatmap focal + ``reg_weight`` x masked L1 regression (+ HPD when ``cfg.hpd.active(step)``);
+        parts ``heatmap``, ``reg`` (+ ``hpd``, ``hpd_matches``)."""
         cfg = self.cfg
         out = self(batch)
         C = cfg.num_classes
@@ -88,48 +79,11 @@ class CenterPointStudent(nn.Module):
         mask = torch.cat([t.code_mask for t in targets])
         reg_loss = masked_l1(pred, code_t, mask, self.code_weight) / (code_t.shape[0] + 1e-4)
         total = cfg.heatmap_weight * hm_loss + cfg.reg_weight * reg_loss
-        parts = {"heatmap": float(hm_loss.detach()), "reg": float(reg_loss.detach())}
+        parts = {"heatmap": hm_loss.detach(), "reg": reg_loss.detach()}
         if cfg.hpd.active(step) and batch.teacher_proposals is not None:
             hpd = cfg.hpd
             student_props = extract_proposals(torch.sigmoid(out.heatmap_logits), self.grid, hpd.k, hpd.peak_kernel)
             loss, matches = hpd_loss(batch.teacher_proposals, student_props, hpd.radius, hpd.lambda_prior, hpd.lambda_score)
             total = total + hpd.weight * loss
-            parts.update(hpd=float(loss.detach()), hpd_matches=float(matches))
-        return total, parts
-
-    # ------------------------------------------------------------------ inference
-
-    def decode(self, out: StudentOutput, score_threshold: float | None = None) -> list[Detections]:
-        """Peaks -> boxes, then class-aware rotated BEV NMS, at most ``max_detections`` per frame."""
-        cfg = self.cfg
-        thr = cfg.score_threshold if score_threshold is None else score_threshold
-        probs = torch.sigmoid(out.heatmap_logits)
-        peaks = topk_peaks(probs, cfg.pre_max, cfg.peak_kernel)
-        code = gather_cells(out.box_code, peaks.iy, peaks.ix).double()  # (B, K, D)
-        class_probs = gather_cells(probs, peaks.iy, peaks.ix).float().numpy()
-        cells = torch.stack([peaks.ix, peaks.iy], dim=-1).double() + code[..., :2]
-        centre = self.grid.cell_to_world(cells)
-        dims = torch.exp(code[..., 3:6].clamp(-6.0, 6.0))
-        yaw = torch.atan2(code[..., 6], code[..., 7])
-        boxes = torch.cat([centre, code[..., 2:3], dims, yaw[..., None]], dim=-1).numpy()
-        vel = code[..., 8:10].numpy() if cfg.with_velocity else np.full(boxes.shape[:2] + (2,), np.nan)
-        scores = peaks.scores.float().numpy()
-        labels = peaks.labels.numpy().astype(np.int64)
-        result = []
-        for b in range(boxes.shape[0]):
-            idx = np.flatnonzero(scores[b] >= thr)
-            if idx.size:
-                kept = class_aware_nms(boxes[b][idx], scores[b][idx], labels[b][idx], cfg.nms_iou)
-                idx = idx[kept[: cfg.max_detections]]
-            result.append(Detections(boxes[b][idx], scores[b][idx], labels[b][idx], class_probs[b][idx], vel[b][idx]))
-        return result
-
-    def detect(self, batch: Batch, score_threshold: float | None = None) -> list[Detections]:
-        """Detections of every frame (boxes, scores, labels, class probabilities, velocity or NaN)."""
-        return self.decode(eval_forward(self, batch), score_threshold)
-
-    def heatmap_proposals(self, batch: Batch, k: int | None = None) -> list[HeatmapProposals]:
-        """Top-``k`` heatmap proposals of every frame (e.g. to inspect HPD)."""
-        out = eval_forward(self, batch)
-        return [p.detach() for p in extract_proposals(torch.sigmoid(out.heatmap_logits), self.grid, k or self.cfg.hpd.k,
-                                                      self.cfg.hpd.peak_kernel)]
+            parts.update(hpd=loss.detach(), hpd_matches=float(matches))
+        return LossResult(total, parts)

@@ -6,14 +6,15 @@
 *Global stream*: a 1x1 conv gives per-class centre heatmaps (CenterPoint Gaussian targets, focal loss);
 the top-K peaks become queries (BEV_t at the peak cell + an embedding of the peak class + the
 sinusoidal encoding of the cell), decoded by the shared DEC_phi into class logits and a box code
-:data:`GLOBAL_CODE`. Queries are assigned to the target pool (seen GT + unseen GBS proposals) by
+:data:`~labelfactory.models.box_coder.CENTER_CODE`. Queries are assigned to the target pool (seen GT + unseen GBS proposals) by
 class-aware Hungarian matching; losses: sigmoid focal classification (per-class weights, 0.45 for
 unseen classes by default) and L1 on the box code.
 
 *Local stream* (Seen-Guided Local Query): each GBS box is rasterised on the grid, BEV_t is max-pooled
 over its cells, an embedding of its geometry, an encoding of the LiDAR points around it in its own
 normalised frame (:mod:`labelfactory.models.box_points`) and the encoding of its centre cell are
-added, and the same DEC_phi predicts class logits and the correction :data:`LOCAL_CODE` plus a
+added, and the same DEC_phi predicts class logits and the correction
+:data:`~labelfactory.models.box_coder.LOCAL_CODE` plus a
 heading-flip logit. Supervised by the matched seen GT (smooth-L1 + focal, BCE for the flip), weight
 ``lambda_rect``: matched proposals learn their GT's class and box, unmatched seen-class proposals
 learn "background", unmatched unseen-class proposals are ignored (nothing to judge them against).
@@ -34,6 +35,12 @@ fold; unseen classes are corrected by the probes' ensemble, shrunk per component
 out-of-fold errors validate it (:attr:`BEVTeacher.transfer_calibration`, calibrated by the teacher
 stage, saved with the weights), after the class-agnostic return cover the same calibration chose
 (:mod:`labelfactory.models.cover`). Seen classes get the local stream's own correction.
+
+The class holds the layers, ``forward`` and the loss; box codes live in
+:mod:`labelfactory.models.box_coder`, decoding a frozen teacher's output into boxes in
+:mod:`labelfactory.models.teacher_decode`. Forward and loss keep tensors tensors: the batch's host
+arrays enter as tensors, and only the Hungarian matcher (:mod:`labelfactory.models.assign`) reads
+its cost on the host.
 """
 
 from __future__ import annotations
@@ -46,81 +53,19 @@ import torch.nn.functional as F
 from torch import nn
 
 from labelfactory.classes import CLASS_INDEX, CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS
-from labelfactory.geometry.boxes import normalize_yaw
 from labelfactory.models.assign import MatchWeights, hungarian_assign, matching_cost
 from labelfactory.models.batch import Batch, LocalQueries
+from labelfactory.models.box_coder import decode_center, encode_center, encode_correction, long_side_first
 from labelfactory.models.box_points import BoxPointEncoder, gather_box_points
 from labelfactory.models.config import TeacherConfig
-from labelfactory.models.cover import return_extremes
 from labelfactory.models.decoder import QueryDecoder, prediction_head
-from labelfactory.models.detections import Detections, RefinedBoxes
 from labelfactory.models.encoders import BEVUNet, ImageEncoder, conv_block, lidar_occupancy
 from labelfactory.models.heatmap import PRIOR_BIAS, Peaks, build_center_targets, gather_cells, heatmap_focal_loss, topk_peaks
-from labelfactory.models.hpd import HeatmapProposals, extract_proposals
-from labelfactory.models.inference import eval_forward
-from labelfactory.models.view_transform import lift_heights, lift_to_bev
-from labelfactory.models.losses import masked_l1, masked_smooth_l1, sigmoid_focal_loss
+from labelfactory.models.losses import LossResult, masked_l1, masked_smooth_l1, sigmoid_focal_loss
 from labelfactory.models.posenc import sinusoidal_2d
 from labelfactory.models.rasterize import box_cells, box_max_pool
-from labelfactory.models.transfer import COVER_REACHES, OutOfFold, TransferCalibration, TransferProbes, ensemble, scale_correction
-
-#: Global box code: centre offset in cells from the query's cell centre, z (m), log sizes, yaw sin/cos.
-GLOBAL_CODE: tuple[str, ...] = ("off_x", "off_y", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw")
-#: Local correction, in the frame of the box it corrects: centre offset along its heading / its
-#: length, across / its width, up / its height; log size ratios; sin/cos of the yaw change modulo a
-#: half turn (in [-pi/2, pi/2]). The half turn itself is the separate flip logit.
-LOCAL_CODE: tuple[str, ...] = ("dx_l", "dy_w", "dz_h", "log_sl", "log_sw", "log_sh", "sin_dyaw", "cos_dyaw")
-
-
-def wrap_angle(a: torch.Tensor | np.ndarray, period: float = 2 * np.pi):
-    """Angles wrapped to ``[-period/2, period/2)``."""
-    return (a + period / 2) % period - period / 2
-
-
-def encode_correction(boxes: torch.Tensor, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The :data:`LOCAL_CODE` correction (M, 8) and the flip target (M,) bool that turn ``boxes`` into
-    ``targets`` (both (M, 7)): ``flip`` when the target heading is more than a quarter turn away."""
-    d = targets[:, :2] - boxes[:, :2]
-    c, s = torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6])
-    along, across = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
-    dyaw = wrap_angle(targets[:, 6] - boxes[:, 6])
-    flip = dyaw.abs() > torch.pi / 2
-    res = wrap_angle(dyaw, torch.pi)
-    offsets = torch.stack([along / boxes[:, 3], across / boxes[:, 4], (targets[:, 2] - boxes[:, 2]) / boxes[:, 5]], dim=1)
-    code = torch.cat([offsets, torch.log(targets[:, 3:6] / boxes[:, 3:6]), res.sin()[:, None], res.cos()[:, None]], dim=1)
-    return code, flip
-
-
-def apply_correction(boxes: np.ndarray, correction: np.ndarray, flip: np.ndarray, max_log_scale: float) -> np.ndarray:
-    """Apply :data:`LOCAL_CODE` corrections (M, 8) and half-turn ``flip`` (M,) bool to ``boxes`` (M, 7);
-    log scales clipped to ±``max_log_scale``."""
-    b = np.asarray(boxes, dtype=np.float64)
-    k = np.asarray(correction, dtype=np.float64)
-    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
-    along, across = k[:, 0] * b[:, 3], k[:, 1] * b[:, 4]
-    out = b.copy()
-    out[:, 0] = b[:, 0] + along * c - across * s
-    out[:, 1] = b[:, 1] + along * s + across * c
-    out[:, 2] = b[:, 2] + k[:, 2] * b[:, 5]
-    out[:, 3:6] = b[:, 3:6] * np.exp(np.clip(k[:, 3:6], -max_log_scale, max_log_scale))
-    out[:, 6] = normalize_yaw(b[:, 6] + np.arctan2(k[:, 6], k[:, 7]) + np.pi * np.asarray(flip, dtype=bool))
-    return out
-
-
-def long_side_first(boxes: np.ndarray, swap: np.ndarray, inverse: bool = False) -> np.ndarray:
-    """Boxes (M, 7) with length and width exchanged and the yaw turned a quarter turn where ``swap``
-    (M,) bool — the same footprint, described along its long side — or back (``inverse``).
-
-    The local stream sees every box of a class without a full-turn heading (barriers: period pi;
-    cones: none) this way round: a barrier's long side is its *width* by the nuScenes convention,
-    and a correction learned on cars, whose long side is their length, would otherwise turn unseen
-    barriers by up to a quarter turn. Classes with a heading keep their length along it."""
-    out = np.array(boxes, dtype=np.float64, copy=True)
-    swap = np.asarray(swap, dtype=bool)
-    out[swap, 3], out[swap, 4] = boxes[swap, 4], boxes[swap, 3]
-    out[swap, 6] = normalize_yaw(out[swap, 6] + (-np.pi / 2 if inverse else np.pi / 2))
-    return out
-
+from labelfactory.models.transfer import TransferCalibration, TransferProbes
+from labelfactory.models.view_transform import lift_heights, lift_to_bev
 
 def heading_masks() -> tuple[torch.Tensor, torch.Tensor]:
     """Per class (C,) bool: whether the yaw is defined at all, and whether its half turn (flip) is."""
@@ -137,7 +82,7 @@ def box_geometry(boxes: torch.Tensor) -> torch.Tensor:
 @dataclass
 class GlobalOutput:
     """Global-stream output: ``peaks`` (B, K) query cells/classes/heatmap scores, ``logits`` (B, K, C),
-    ``box_code`` (B, K, 8) in :data:`GLOBAL_CODE`."""
+    ``box_code`` (B, K, 8) in :data:`~labelfactory.models.box_coder.CENTER_CODE` at the peaks' cell centres."""
 
     peaks: Peaks
     logits: torch.Tensor
@@ -147,10 +92,10 @@ class GlobalOutput:
 @dataclass
 class LocalOutput:
     """Local-stream output over all frames' proposals concatenated (M rows): ``logits`` (M, C),
-    ``correction`` (M, 8) in :data:`LOCAL_CODE`, ``flip_logit`` (M,), ``batch_index`` (M,),
-    ``has_cells`` (M,) bool, ``boxes`` (M, 7) inputs as the stream sees them and ``swapped`` (M,)
-    bool where that is :func:`long_side_first` of the query box; with transfer probes, their ``probe_correction``
-    (K, M, 8) and ``probe_flip_logit`` (K, M)."""
+    ``correction`` (M, 8) in :data:`~labelfactory.models.box_coder.LOCAL_CODE`, ``flip_logit`` (M,),
+    ``batch_index`` (M,), ``has_cells`` (M,) bool, ``boxes`` (M, 7) inputs as the stream sees them and
+    ``swapped`` (M,) bool where that is :func:`~labelfactory.models.box_coder.long_side_first` of the
+    query box; with transfer probes, their ``probe_correction`` (K, M, 8) and ``probe_flip_logit`` (K, M)."""
 
     logits: torch.Tensor
     correction: torch.Tensor
@@ -158,7 +103,7 @@ class LocalOutput:
     batch_index: torch.Tensor
     has_cells: torch.Tensor
     boxes: torch.Tensor
-    swapped: np.ndarray
+    swapped: torch.Tensor
     probe_correction: torch.Tensor | None = None
     probe_flip_logit: torch.Tensor | None = None
 
@@ -171,17 +116,9 @@ class TeacherOutput:
     local: LocalOutput | None
 
 
-@dataclass
-class TeacherPrediction:
-    """Everything the frozen teacher says about one frame (one forward pass)."""
-
-    refined: RefinedBoxes | None
-    detections: Detections
-    proposals: HeatmapProposals
-
-
 class BEVTeacher(nn.Module):
-    """The BEVOpen3D teacher. ``forward(batch) -> TeacherOutput``; ``training_loss(batch)``; ``predict``."""
+    """The BEVOpen3D teacher. ``forward(batch) -> TeacherOutput``; ``training_loss(batch) -> LossResult``
+    (decoding: :func:`labelfactory.models.teacher_decode.predict`)."""
 
     kind = "teacher"
 
@@ -223,7 +160,7 @@ class BEVTeacher(nn.Module):
         yaw_defined, flip_defined = heading_masks()
         self.register_buffer("yaw_defined", yaw_defined, persistent=False)
         self.register_buffer("flip_defined", flip_defined, persistent=False)
-        self.register_buffer("footprint_only", ~flip_defined, persistent=False)  # long side first (long_side_first)
+        self.register_buffer("footprint_only", ~flip_defined, persistent=False)  # described long_side_first
         # Encodings of the pooled memory cells, at their centres in full-grid cell coordinates.
         H, W = cfg.grid.shape
         p = cfg.memory_pool
@@ -265,7 +202,7 @@ class BEVTeacher(nn.Module):
         q = gather_cells(bev, peaks.iy, peaks.ix)
         q = q + self.class_embed(F.one_hot(peaks.labels, self.cfg.num_classes).to(q.dtype))
         pos = sinusoidal_2d(peaks.cell_centers(), self.cfg.bev_channels, self.grid.shape)
-        valid = torch.ones(q.shape[:2], dtype=torch.bool)
+        valid = torch.ones(q.shape[:2], dtype=torch.bool, device=q.device)
         x = self.decoder(q, pos, valid, *memory)
         return GlobalOutput(peaks, self.cls_head(x), self.global_box_head(x))
 
@@ -275,12 +212,12 @@ class BEVTeacher(nn.Module):
         counts = [0 if q is None else len(q) for q in local]
         if sum(counts) == 0:
             return None
-        frames = _query_frames(batch)
-        labels = np.concatenate([q.labels for q in frames])
-        raw = np.concatenate([q.boxes for q in frames])
-        swapped = self.footprint_only[labels].numpy() & (raw[:, 4] > raw[:, 3])
-        boxes = torch.from_numpy(long_side_first(raw, swapped)).to(bev.dtype)
-        batch_index = torch.repeat_interleave(torch.arange(len(local)), torch.tensor(counts))
+        frames = query_frames(batch)
+        labels = torch.from_numpy(np.concatenate([q.labels for q in frames])).to(bev.device)
+        raw = torch.from_numpy(np.concatenate([q.boxes for q in frames])).to(bev.device)
+        swapped = self.footprint_only[labels] & (raw[:, 4] > raw[:, 3])
+        boxes = long_side_first(raw, swapped).to(bev.dtype)
+        batch_index = torch.repeat_interleave(torch.arange(len(local), device=bev.device), torch.tensor(counts, device=bev.device))
         pooled, has_cells = box_max_pool(bev, box_cells(boxes, self.grid), batch_index)
         q = pooled + self.geometry_embed(box_geometry(boxes))
         bp = None
@@ -320,20 +257,12 @@ class BEVTeacher(nn.Module):
         return TeacherOutput(bev, heatmap_logits, self.global_stream(bev, heatmap_logits, memory),
                              self.local_stream(bev, batch, memory))
 
-    # ------------------------------------------------------------------ decoding
-
-    def decode_global_boxes(self, out: GlobalOutput) -> torch.Tensor:
-        """Boxes (B, K, 7) of the global queries (sizes clipped to exp(±6) m)."""
-        code = out.box_code
-        centre = self.grid.cell_to_world(out.peaks.cell_centers() + code[..., :2])
-        dims = torch.exp(code[..., 3:6].clamp(-6.0, 6.0))
-        yaw = torch.atan2(code[..., 6], code[..., 7])
-        return torch.cat([centre, code[..., 2:3], dims, yaw[..., None]], dim=-1)
-
     # ------------------------------------------------------------------ losses
 
-    def training_loss(self, batch: Batch, step: int = 0) -> tuple[torch.Tensor, dict[str, float]]:
-        """Total loss and its parts (floats) for one batch. ``step`` is unused (uniform loop API)."""
+    def training_loss(self, batch: Batch, step: int = 0) -> LossResult:
+        """Total loss and its named parts for one batch: ``heatmap``, ``global_cls``, ``global_box``,
+        ``matched`` (global matches), with local queries ``local_cls``/``local_box``/``local_flip``, with
+        transfer probes ``probe_box``/``probe_flip``. ``step`` is unused (uniform loop API)."""
         out = self(batch)
         cfg = self.cfg
         C = cfg.num_classes
@@ -352,21 +281,21 @@ class BEVTeacher(nn.Module):
             if out.local.probe_correction is not None:  # probes: their own parameters only (raw point inputs)
                 parts.update(probe_box=p_box, probe_flip=p_flip)
                 total = total + cfg.lambda_rect * (p_box + p_flip)
-        logged = {k: float(v.detach()) for k, v in parts.items()}
+        logged = {k: v.detach() for k, v in parts.items()}
         logged["matched"] = float(n_pos)
-        return total, logged
+        return LossResult(total, logged)
 
     def _global_loss(self, out: GlobalOutput, batch: Batch, keeps: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, int]:
         cfg = self.cfg
         weights = MatchWeights(cfg.match_cls, cfg.match_center, cfg.match_size, cfg.match_max_center_distance,
                                cfg.match_min_size_iou)
-        pred_boxes = self.decode_global_boxes(out).detach().double().numpy()
+        pred_boxes = decode_center(out.box_code, out.peaks.cell_centers(), self.grid).detach()
         cls_target = torch.zeros_like(out.logits)
         rows_b, rows_q, gt_rows = [], [], []
         for b in range(out.logits.shape[0]):
             gt = batch.boxes[b][keeps[b]]
             gl = batch.labels[b][keeps[b]]
-            cost = matching_cost(out.logits[b], pred_boxes[b], out.peaks.labels[b].numpy(), gt, gl, self.grid.extent, weights)
+            cost = matching_cost(out.logits[b], pred_boxes[b], out.peaks.labels[b], gt, gl, self.grid.extent, weights)
             qi, gj = hungarian_assign(cost)
             cls_target[b, torch.from_numpy(qi), torch.from_numpy(gl[gj])] = 1.0
             rows_b.append(np.full(qi.size, b))
@@ -379,20 +308,19 @@ class BEVTeacher(nn.Module):
             return cls_loss, out.box_code.sum() * 0.0, 0
         bi = torch.from_numpy(np.concatenate(rows_b))
         qi = torch.from_numpy(np.concatenate(rows_q))
-        gt = torch.from_numpy(np.concatenate(gt_rows)).to(out.box_code.dtype)
-        query_cell = out.peaks.cell_centers()[bi, qi]
-        offset = self.grid.world_to_cell(gt[:, :2]) - query_cell
-        code_t = torch.cat([offset, gt[:, 2:3], torch.log(gt[:, 3:6]), gt[:, 6:7].sin(), gt[:, 6:7].cos()], dim=1)
+        gt = torch.from_numpy(np.concatenate(gt_rows)).to(out.box_code.device, out.box_code.dtype)
+        code_t = encode_center(gt, out.peaks.cell_centers()[bi, qi], self.grid)
         pred = out.box_code[bi, qi]
         box_loss = masked_l1(pred, code_t, torch.ones_like(pred)) / norm
         return cls_loss, box_loss, n_pos
 
     def _local_loss(self, out: LocalOutput, batch: Batch) -> tuple[torch.Tensor, ...]:
-        """Local classification, box (:data:`LOCAL_CODE`) and flip losses, normalised by the matches,
-        and the transfer probes' box and flip losses (each probe: every matched row but its class's)."""
-        frames = _query_frames(batch)
-        matched, t_labels = _matched_targets(out, frames)
-        proposal_labels = torch.from_numpy(np.concatenate([q.labels for q in frames]))
+        """Local classification, box (:data:`~labelfactory.models.box_coder.LOCAL_CODE`) and flip
+        losses, normalised by the matches, and the transfer probes' box and flip losses (each probe:
+        every matched row but its class's)."""
+        frames = query_frames(batch)
+        matched, t_labels = matched_targets(out, frames)
+        proposal_labels = torch.from_numpy(np.concatenate([q.labels for q in frames])).to(out.logits.device)
         cls_target = torch.zeros_like(out.logits)
         rows = torch.nonzero(matched).squeeze(1)
         cls_target[rows, t_labels[rows]] = 1.0
@@ -400,14 +328,14 @@ class BEVTeacher(nn.Module):
         # proposals of unseen classes have no GT to be judged against and get no local loss.
         judged = matched | ~self.unseen_mask[proposal_labels]
         use = (out.has_cells & judged).to(out.logits.dtype)[:, None]
-        norm = max(int(matched.sum()), 1)
+        norm = matched.sum().clamp(min=1)
         cls_loss = sigmoid_focal_loss(out.logits, cls_target, use * self.class_weight) / norm
         if rows.numel() == 0:
             zero = out.correction.sum() * 0.0 + out.flip_logit.sum() * 0.0
             if out.probe_correction is not None:
                 zero = zero + out.probe_correction.sum() * 0.0 + out.probe_flip_logit.sum() * 0.0
             return cls_loss, zero, zero, zero, zero
-        targets = torch.from_numpy(self._targets_long_side_first(frames)).to(out.boxes.dtype)
+        targets = targets_long_side_first(frames, self.footprint_only).to(out.boxes.dtype)
         code_t, flip_t = encode_correction(out.boxes[rows], targets[rows])
         labels = t_labels[rows]
         weight = torch.ones_like(code_t)
@@ -418,7 +346,7 @@ class BEVTeacher(nn.Module):
                      * flip_w).sum() / norm
         if out.probe_correction is None:
             return cls_loss, box_loss, flip_loss, box_loss * 0.0, flip_loss * 0.0
-        held = torch.tensor(self.transfer_probes.held_out)
+        held = self.transfer_probes.held_out_index
         # (K, R): probe j never sees class j (nor, whatever the caller passes, an unseen class).
         keep = ((labels[None, :] != held[:, None]) & ~self.unseen_mask[labels][None, :]).to(code_t.dtype)
         p_norm = keep.sum(dim=1).clamp(min=1.0)
@@ -427,23 +355,6 @@ class BEVTeacher(nn.Module):
         p_flip = F.binary_cross_entropy_with_logits(out.probe_flip_logit[:, rows], flip_t.to(code_t.dtype).expand(len(held), -1),
                                                     reduction="none") * flip_w * keep
         return cls_loss, box_loss, flip_loss, (p_box.sum(dim=(1, 2)) / p_norm).sum(), (p_flip.sum(dim=1) / p_norm).sum()
-
-    # ------------------------------------------------------------------ inference
-
-    @torch.no_grad()
-    def predict(
-        self, batch: Batch, num_proposals: int | None = None, score_threshold: float | None = None
-    ) -> list[TeacherPrediction]:
-        """One frozen forward pass: per frame, the refined local boxes (None without local queries), the
-        global detections (score = sigmoid(class logit) x heatmap peak score, at the query's class,
-        kept when >= ``score_threshold``) and the top-``num_proposals`` heatmap proposals for HPD."""
-        out = eval_forward(self, batch)
-        thr = self.cfg.score_threshold if score_threshold is None else score_threshold
-        k = self.cfg.num_queries if num_proposals is None else num_proposals
-        proposals = extract_proposals(torch.sigmoid(out.heatmap_logits), self.grid, k, self.cfg.peak_kernel)
-        detections = self._global_detections(out.global_, thr)
-        refined = self._refined(out.local, batch)
-        return [TeacherPrediction(refined[b], detections[b], proposals[b].detach()) for b in range(len(batch))]
 
     def grad_clip_groups(self) -> list[list[nn.Parameter]]:
         """The transfer probes are clipped apart from the teacher, so that their (summed, K-fold)
@@ -461,126 +372,25 @@ class BEVTeacher(nn.Module):
     def set_transfer(self, calibration: TransferCalibration) -> None:
         self.transfer.copy_(calibration.as_tensor())
 
-    def _targets_long_side_first(self, frames: list[LocalQueries]) -> np.ndarray:
-        """The frames' local target boxes (M, 7), those of footprint-only query classes described long
-        side first by their own shape (like their query boxes, so that a correction never has to
-        learn a change of description)."""
-        targets = np.concatenate([q.target_boxes for q in frames])
-        labels = np.concatenate([q.labels for q in frames])
-        with np.errstate(invalid="ignore"):  # NaN rows of unmatched queries
-            swap = self.footprint_only[labels].numpy() & (targets[:, 4] > targets[:, 3])
-        return long_side_first(targets, swap)
 
-    @torch.no_grad()
-    def out_of_fold(self, batch: Batch) -> OutOfFold:
-        """The transfer probes' predictions for the batch's matched seen-class proposals, each from
-        the probe that never saw its GT class (empty without probes or matches)."""
-        empty = OutOfFold.concat([])
-        if self.transfer_probes is None:
-            return empty
-        out = eval_forward(self, batch).local
-        if out is None:
-            return empty
-        frames = _query_frames(batch)
-        matched, labels = _matched_targets(out, frames)
-        held = torch.tensor(self.transfer_probes.held_out)
-        r = torch.nonzero(matched & torch.isin(labels, held)).squeeze(1)
-        if r.numel() == 0:
-            return empty
-        j = (labels[r, None] == held[None, :]).to(torch.int64).argmax(dim=1)  # the probe that held it out
-        rows = r.numpy()
-        targets = self._targets_long_side_first(frames)[rows]
-        boxes = self._stream_boxes(out, batch, None)[rows]
-        extremes = return_extremes(batch.points, batch.point_batch, torch.from_numpy(boxes), out.batch_index[r], COVER_REACHES)
-        return OutOfFold(labels[r].numpy().astype(np.int64), boxes, targets.astype(np.float64),
-                         out.probe_correction[j, r].double().numpy(), torch.sigmoid(out.probe_flip_logit[j, r]).double().numpy(),
-                         extremes)
-
-    def refine(self, batch: Batch) -> list[RefinedBoxes | None]:
-        """Locally refined GBS boxes of every frame (row-aligned with ``batch.local``)."""
-        return [p.refined for p in self.predict(batch)]
-
-    def detect(self, batch: Batch, score_threshold: float | None = None) -> list[Detections]:
-        """Global top-K detections of every frame."""
-        return [p.detections for p in self.predict(batch, score_threshold=score_threshold)]
-
-    def _global_detections(self, out: GlobalOutput, threshold: float) -> list[Detections]:
-        boxes = self.decode_global_boxes(out).double().numpy()
-        probs = torch.sigmoid(out.logits)
-        labels = out.peaks.labels
-        scores = (probs.gather(2, labels[..., None]).squeeze(2) * out.peaks.scores).numpy()
-        result = []
-        for b in range(boxes.shape[0]):
-            keep = scores[b] >= threshold
-            order = np.argsort(-scores[b][keep], kind="stable")
-            idx = np.flatnonzero(keep)[order]
-            result.append(Detections(boxes[b][idx], scores[b][idx].astype(np.float32), labels[b].numpy()[idx].astype(np.int64),
-                                     probs[b].numpy()[idx].astype(np.float32), np.full((idx.size, 2), np.nan)))
-        return result
-
-    def _refined(self, out: LocalOutput | None, batch: Batch) -> list[RefinedBoxes | None]:
-        result: list[RefinedBoxes | None] = [None if q is None else _empty_refined(q, self.cfg.num_classes) for q in batch.local]
-        if out is None:
-            return result
-        probs = torch.sigmoid(out.logits).numpy().astype(np.float32)
-        corr = out.correction.double().numpy()
-        p_flip = torch.sigmoid(out.flip_logit).double().numpy()
-        if out.probe_correction is not None:  # unseen classes: the probes' (validated) correction
-            probe_corr, probe_flip = ensemble(out.probe_correction.double().numpy(),
-                                              torch.sigmoid(out.probe_flip_logit).double().numpy())
-        has = out.has_cells.numpy()
-        bidx = out.batch_index.numpy()
-        cal = self.transfer_calibration if self.transfer_probes is not None else None
-        stream_boxes = self._stream_boxes(out, batch, cal)
-        for b, q in enumerate(batch.local):
-            if q is None or len(q) == 0:
-                continue
-            rows = np.flatnonzero(bidx == b)
-            c = corr[rows].copy()
-            pf = p_flip[rows].copy()
-            unseen = self.unseen_mask[q.labels].numpy()
-            threshold = np.full(rows.size, self.cfg.flip_threshold)
-            if cal is not None:  # unseen classes: the probes' correction, as far as it was validated
-                c[unseen], pf[unseen] = probe_corr[rows][unseen], probe_flip[rows][unseen]
-                c[unseen] = scale_correction(c[unseen], cal.center, cal.size, cal.yaw)
-                threshold[unseen] = cal.flip_threshold
-            c[~self.yaw_defined[q.labels].numpy(), 6:8] = (0.0, 1.0)  # no heading: keep the GBS yaw
-            f = (pf > threshold) & self.flip_defined[q.labels].numpy()
-            fixed = long_side_first(apply_correction(stream_boxes[rows], c, f, self.cfg.max_log_scale), out.swapped[rows], inverse=True)
-            boxes = np.where(has[rows, None], fixed, q.boxes)
-            p = np.where(has[rows, None], probs[rows], 0.0).astype(np.float32)
-            result[b] = RefinedBoxes(boxes, p[np.arange(rows.size), q.labels], q.labels.copy(), p, has[rows].copy())
-        return result
-
-    def _stream_boxes(self, out: LocalOutput, batch: Batch, cal: TransferCalibration | None) -> np.ndarray:
-        """The local rows' query boxes (M, 7) float64 as the stream saw them (:func:`long_side_first`),
-        the unseen-class rows on the grid moved to cover their returns as ``cal`` says."""
-        frames = _query_frames(batch)
-        boxes = long_side_first(np.concatenate([q.boxes for q in frames]), out.swapped)
-        if cal is None or (cal.cover_cap <= 0 and cal.top is None):
-            return boxes
-        rows = np.flatnonzero(self.unseen_mask[np.concatenate([q.labels for q in frames])].numpy() & out.has_cells.numpy())
-        reaches = (cal.reach,) if cal.cover_cap > 0 else ()
-        extremes = return_extremes(batch.points, batch.point_batch, torch.from_numpy(boxes[rows]),
-                                   out.batch_index[rows], reaches)
-        boxes[rows] = cal.cover(boxes[rows], extremes)
-        return boxes
-
-
-def _query_frames(batch: Batch) -> list[LocalQueries]:
+def query_frames(batch: Batch) -> list[LocalQueries]:
     """The batch's local queries of the frames that have any, in batch order (the row order of
     :class:`LocalOutput`)."""
     return [q for q in batch.local if q is not None and len(q)]
 
 
-def _matched_targets(out: LocalOutput, frames: list[LocalQueries]) -> tuple[torch.Tensor, torch.Tensor]:
+def matched_targets(out: LocalOutput, frames: list[LocalQueries]) -> tuple[torch.Tensor, torch.Tensor]:
     """Per local row (M,): whether it has a GT target and lies on the grid, and its target class
     (-1 where unmatched)."""
-    matched = torch.from_numpy(np.concatenate([q.matched for q in frames])) & out.has_cells
-    return matched, torch.from_numpy(np.concatenate([q.target_labels for q in frames]))
+    device = out.has_cells.device
+    matched = torch.from_numpy(np.concatenate([q.matched for q in frames])).to(device) & out.has_cells
+    return matched, torch.from_numpy(np.concatenate([q.target_labels for q in frames])).to(device)
 
 
-def _empty_refined(q: LocalQueries, num_classes: int) -> RefinedBoxes:
-    m = len(q)
-    return RefinedBoxes(q.boxes.copy(), np.zeros(m, np.float32), q.labels.copy(), np.zeros((m, num_classes), np.float32),
-                        np.zeros(m, bool))
+def targets_long_side_first(frames: list[LocalQueries], footprint_only: torch.Tensor) -> torch.Tensor:
+    """The frames' local target boxes (M, 7) float64, those of footprint-only query classes
+    (``footprint_only`` (C,) bool) described long side first by their own shape (like their query
+    boxes, so that a correction never has to learn a change of description); NaN rows stay NaN."""
+    targets = torch.from_numpy(np.concatenate([q.target_boxes for q in frames])).to(footprint_only.device)
+    labels = torch.from_numpy(np.concatenate([q.labels for q in frames])).to(footprint_only.device)
+    return long_side_first(targets, footprint_only[labels] & (targets[:, 4] > targets[:, 3]))

@@ -1,7 +1,8 @@
 """A generic, seeded, resumable CPU training loop for the teacher and the student.
 
 ``train(model, batches, cfg, work_dir=...)`` runs ``cfg.steps`` AdamW steps of
-``model.training_loss(batch, step)``. Reproducibility: the batch order is a function of
+``model.training_loss(batch, step)`` (a :class:`~labelfactory.models.losses.LossResult`; its parts are
+logged as floats). Reproducibility: the batch order is a function of
 ``(cfg.seed, epoch)`` only, the learning rate a function of the step only, deterministic algorithms
 are switched on for the run, and checkpoints carry the optimizer and RNG states, so an interrupted run
 resumed from its last checkpoint continues exactly as an uninterrupted one (same thread count).
@@ -136,7 +137,8 @@ def train(
         for step in range(start, end):
             for group in optimizer.param_groups:
                 group["lr"] = cfg.lr * lr_factor(step, cfg)
-            loss, parts = model.training_loss(batch_for_step(batches, step, cfg.seed), step)
+            loss, named = model.training_loss(batch_for_step(batches, step, cfg.seed), step)
+            parts = {k: float(v) for k, v in named.items()}
             if not torch.isfinite(loss):
                 raise StageError(f"{name} loss is {float(loss)} (parts {parts})", where=f"{name} training step {step}",
                                  fix="lower the learning rate or check the training labels for degenerate boxes")

@@ -45,6 +45,7 @@ from torch import nn
 
 from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS
 from labelfactory.eval.nuscenes import box_errors, mean_error
+from labelfactory.models.box_coder import apply_correction
 from labelfactory.models.box_points import BoxPointEncoder, BoxPoints
 from labelfactory.models.cover import ReturnExtremes, cover_returns
 from labelfactory.models.decoder import prediction_head
@@ -111,7 +112,7 @@ class TransferCalibration:
 
 
 def scale_correction(correction: np.ndarray, center: float, size: float, yaw: float) -> np.ndarray:
-    """A :data:`~labelfactory.models.teacher.LOCAL_CODE` correction (M, 8) with its centre offsets,
+    """A :data:`~labelfactory.models.box_coder.LOCAL_CODE` correction (M, 8) with its centre offsets,
     log size ratios and yaw residual angle multiplied by the given shrinkages."""
     out = np.array(correction, dtype=np.float64, copy=True)
     out[:, :3] *= center
@@ -123,12 +124,14 @@ def scale_correction(correction: np.ndarray, center: float, size: float, yaw: fl
 
 class TransferProbes(nn.Module):
     """One probe per seen class (``held_out`` class indices): its own point encoder on the box's
-    normalised LiDAR points, a centre/size head and a yaw-residual/flip head.
+    normalised LiDAR points, a centre/size head and a yaw-residual/flip head (``held_out_index``:
+    the same indices as a (K,) tensor).
     ``forward(box_points) -> (correction (K, M, 8) in LOCAL_CODE, flip_logit (K, M))``."""
 
     def __init__(self, channels: int, held_out: tuple[int, ...]):
         super().__init__()
         self.held_out = tuple(held_out)
+        self.register_buffer("held_out_index", torch.tensor(self.held_out), persistent=False)
         k = len(self.held_out)
         self.encoders = nn.ModuleList([BoxPointEncoder(channels) for _ in range(k)])
         self.geometry_heads = nn.ModuleList([prediction_head(channels, 6, 0.0) for _ in range(k)])
@@ -187,8 +190,6 @@ def calibrate(oof: OutOfFold, max_log_scale: float, min_pairs: int = MIN_PAIRS,
     any held-out class's mean error more than ``max_harm`` (relative) worse than GBS's (module doc;
     the cover has no class-specific part, so every seen class is held out from it). Without any
     held-out class of ``min_pairs`` pairs nothing is validated, and unseen classes get nothing."""
-    from labelfactory.models.teacher import apply_correction
-
     names = [CLASSES[i] for i in oof.labels]
     counts = {c: int(np.sum(oof.labels == i)) for i, c in enumerate(CLASSES)}
     voters = [c for c in CLASSES if counts[c] >= min_pairs]

@@ -131,7 +131,7 @@ def test_ground_and_canopy_returns_never_move_a_box():
 
 def test_the_cover_does_not_depend_on_which_side_is_called_length():
     """Barriers and cones reach the cover described long side first (l, w exchanged, a quarter turn)."""
-    from labelfactory.models.teacher import long_side_first
+    from labelfactory.models.box_coder import long_side_first
 
     pts = np.r_[_patch(BOX, -1.7, 2.1, -0.95, 1.1, z=0.3), _side(BOX, -1.0, 1.0, 0.0, z=0.95)]
     swapped = long_side_first(BOX[None], np.array([True]))
@@ -219,7 +219,8 @@ def test_calibration_leaves_the_cover_off_when_it_hurts_a_held_out_class():
 
 
 def test_the_teacher_covers_unseen_boxes_before_their_correction():
-    from labelfactory.models.teacher import apply_correction, long_side_first
+    from labelfactory.models.box_coder import apply_correction, long_side_first
+    from labelfactory.models.teacher_decode import refine
     from labelfactory.models.transfer import ensemble, scale_correction
 
     cfg = TeacherConfig.tiny(unseen_classes=("truck", "barrier"))
@@ -232,11 +233,11 @@ def test_the_teacher_covers_unseen_boxes_before_their_correction():
 
     held = collate([sample(100, cfg, queries)])
     model.set_transfer(TransferCalibration(0.5, 0.5, 0.0, 1.0))
-    plain = model.refine(held)[0].boxes
+    plain = refine(model, held)[0].boxes
     cal = TransferCalibration(0.5, 0.5, 0.0, 1.0, cover_margin=0.05, cover_cap=0.5, top_margin=0.0)
     model.set_transfer(cal)
     assert model.transfer_calibration == cal
-    covered = model.refine(held)[0].boxes
+    covered = refine(model, held)[0].boxes
     model.eval()
     with torch.no_grad():
         out = model(held).local

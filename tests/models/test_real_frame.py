@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from labelfactory.data.adapters import DatasetConfig, make_adapter
-from labelfactory.models import InputSpec, StudentConfig, TeacherConfig, build_model, collate, make_sample
+from labelfactory.models import InputSpec, StudentConfig, TeacherConfig, build_model, collate, detect, make_sample
 from labelfactory.models.grid import BEVGrid
 from labelfactory.models.view_transform import project_to_cameras
 from tests.data.data_fixture_paths import NUSCENES_DEMO
@@ -44,5 +44,5 @@ def test_teacher_and_student_run_on_the_real_frame(frame):
     sbatch = collate([make_sample(frame, InputSpec.for_student(student_cfg), boxes, names)])
     loss, _ = student.training_loss(sbatch)
     assert torch.isfinite(loss)
-    det = student.detect(sbatch, score_threshold=0.0)[0]
+    det = detect(student, sbatch, score_threshold=0.0)[0]
     assert det.boxes.shape[1] == 7 and np.isfinite(det.boxes).all() and len(det) <= student_cfg.max_detections

@@ -7,7 +7,7 @@ import torch
 
 from labelfactory.classes import CLASS_INDEX
 from labelfactory.geometry.iou import bev_iou
-from labelfactory.models import HPDConfig, InputSpec, StudentConfig, TrainConfig, build_model, collate, make_sample, train
+from labelfactory.models import HPDConfig, InputSpec, StudentConfig, TrainConfig, build_model, collate, detect, make_sample, train
 from labelfactory.models.hpd import extract_proposals
 from tests.models.toy import toy_scene
 
@@ -36,7 +36,7 @@ def test_overfits_and_detects_the_training_boxes():
     result = train(model, [batch], TrainConfig(steps=150, lr=1e-2, warmup_steps=5))
     losses = [h["loss"] for h in result.history]
     assert np.mean(losses[-3:]) < 0.1 * np.mean(losses[:3])
-    det = model.detect(batch)[0]
+    det = detect(model, batch)[0]
     assert det.boxes.shape[1] == 7 and np.all(np.diff(det.scores) <= 0) and len(det) <= CFG.max_detections
     # At least 3 of the 4 boxes are recovered by a detection of their class (robust across seeds).
     found = [bev_iou(box[None], det.boxes[det.labels == label]).max(initial=0.0) > 0.5 for box, label in zip(s.boxes, s.labels)]
@@ -55,7 +55,7 @@ def test_unknown_velocity_is_not_supervised():
     known = collate([sample(0, cfg, velocity=np.tile([1.0, -2.0], (4, 1)))])
     model.training_loss(known)[0].backward()
     assert model.box_head[-1].weight.grad[8:10].abs().sum() > 0
-    assert np.isfinite(model.detect(known)[0].velocity).all()
+    assert np.isfinite(detect(model, known)[0].velocity).all()
 
 
 def test_unseen_classification_weight():

@@ -10,7 +10,8 @@ from labelfactory.classes import CLASS_INDEX
 from labelfactory.models import (
     InputSpec, TeacherConfig, TrainConfig, build_model, collate, make_local_queries, make_sample, train,
 )
-from labelfactory.models.teacher import apply_correction, encode_correction
+from labelfactory.models.box_coder import apply_correction, encode_correction
+from labelfactory.models.teacher_decode import detect, predict, refine
 from tests.models.toy import toy_scene
 
 CFG = TeacherConfig.tiny()
@@ -66,7 +67,7 @@ def test_overfits_one_batch():
     assert np.mean(losses[-3:]) < 0.3 * np.mean(losses[:3])
     assert result.history[-1]["heatmap"] < 0.5 * result.history[0]["heatmap"]
     # Every object is found by a global detection of its class near its centre.
-    det = model.predict(batch)[0].detections
+    det = predict(model, batch)[0].detections
     for box, label in zip(frame_sample.boxes, frame_sample.labels):
         same = det.labels == label
         assert same.any() and np.hypot(*(det.boxes[same, :2] - box[:2]).T).min() < 1.5
@@ -92,7 +93,7 @@ def test_local_refinement_learns_a_constant_offset():
     model = build_model(cfg, 0)
     train(model, batches, TrainConfig(steps=60, lr=5e-3, warmup_steps=5))
     held_out = collate([sample(100, cfg, gbs)])  # unseen positions, same offset
-    refined = model.refine(held_out)[0]
+    refined = refine(model, held_out)[0]
     gt, before = held_out.boxes[0], held_out.local[0].boxes
     centre_err = lambda b: np.abs(b[:, :2] - gt[:, :2]).mean()  # noqa: E731
     size_err = lambda b: np.abs(np.log(b[:, 3:6] / gt[:, 3:6])).mean()  # noqa: E731
@@ -113,11 +114,11 @@ def test_local_stream_learns_reversed_headings_but_never_flips_symmetric_classes
     cfg = TeacherConfig.tiny(lambda_rect=4.0)
     batches = [collate([sample(2 * i, cfg, reversed_gbs), sample(2 * i + 1, cfg, reversed_gbs)]) for i in range(2)]
     model = build_model(cfg, 0)
-    before = model.refine(batches[0])[0]
+    before = refine(model, batches[0])[0]
     assert np.allclose(np.cos(before.boxes[:, 6] - batches[0].local[0].boxes[:, 6]), 1.0, atol=0.05)  # flip prior: off
     train(model, batches, TrainConfig(steps=40, lr=5e-3, warmup_steps=5))
     held_out = collate([sample(100, cfg, reversed_gbs)])
-    refined = model.refine(held_out)[0]
+    refined = refine(model, held_out)[0]
     gt, names = held_out.boxes[0], [n for n in held_out.local[0].labels]
     yaw_err = np.abs(np.angle(np.exp(1j * (refined.boxes[:, 6] - gt[:, 6]))))
     barrier = np.array([n == CLASS_INDEX["barrier"] for n in names])
@@ -126,7 +127,7 @@ def test_local_stream_learns_reversed_headings_but_never_flips_symmetric_classes
     assert np.all(yaw_err[barrier] > np.pi - 0.3)  # a barrier's half turn is the same box: never flipped
     # A cone has no heading: its GBS yaw is kept as it is.
     cone = collate([sample(100, cfg, lambda b, n: make_local_queries(b[:1] + [0, 0, 0, 0, 0, 0, 0.7], ["traffic_cone"]))])
-    assert np.isclose(model.refine(cone)[0].boxes[0, 6], cone.local[0].boxes[0, 6], atol=1e-12)
+    assert np.isclose(refine(model, cone)[0].boxes[0, 6], cone.local[0].boxes[0, 6], atol=1e-12)
 
 
 def test_predict_api_and_out_of_range_proposals():
@@ -134,7 +135,7 @@ def test_predict_api_and_out_of_range_proposals():
     boxes = np.array([[2.0, 3.0, -1.0, 4.5, 1.9, 1.6, 0.1], [40.0, 0.0, -1.0, 4.5, 1.9, 1.6, 0.0]])
     s0 = sample(0, local=lambda b, n: make_local_queries(boxes, ["bus", "car"]))
     batch = collate([s0, sample(1)])
-    preds = model.predict(batch, num_proposals=5, score_threshold=0.0)
+    preds = predict(model, batch, num_proposals=5, score_threshold=0.0)
     assert model.training  # predict() restores the mode it found
     r = preds[0].refined
     assert preds[1].refined is None
@@ -146,7 +147,7 @@ def test_predict_api_and_out_of_range_proposals():
     assert np.all((d.scores >= 0) & (d.scores <= 1)) and np.isnan(d.velocity).all()
     p = preds[0].proposals
     assert len(p) == 5 and p.probs.shape == (5, C) and not p.probs.requires_grad
-    assert [len(x) for x in model.detect(batch, score_threshold=2.0)] == [0, 0]
+    assert [len(x) for x in detect(model, batch, score_threshold=2.0)] == [0, 0]
 
 
 def test_correction_round_trip():
@@ -204,7 +205,7 @@ def _same_footprint(a, b):
 
 
 def test_long_side_first_is_the_same_box_and_round_trips():
-    from labelfactory.models.teacher import long_side_first
+    from labelfactory.models.box_coder import long_side_first
 
     boxes = np.array([[1.0, 2.0, 0.5, 0.5, 2.5, 1.0, 0.3], [4.0, -1.0, 0.0, 4.5, 1.9, 1.6, -2.9]])
     swap = np.array([True, False])
@@ -226,6 +227,6 @@ def test_a_barrier_is_refined_the_same_whichever_way_it_is_described():
         batch = collate([sample(7, local=lambda gt, n: make_local_queries(np.r_[b, np.c_[gt[:1, :3], [[2.0, 4.0, 1.6, 0.0]]]], ["barrier", "car"]))])
         out = model(batch).local
         assert out.swapped.tolist() == [bool(b[0, 4] > b[0, 3]), False]
-        refined.append(model.refine(batch)[0].boxes)
+        refined.append(refine(model, batch)[0].boxes)
     assert _same_footprint(refined[0][0], refined[1][0])
     assert refined[0][0, 4] > refined[0][0, 3]  # handed back in the convention it came in

@@ -9,7 +9,7 @@ import torch
 from labelfactory.errors import StageError
 from labelfactory.models import (
     InputSpec, StudentConfig, TeacherConfig, TrainConfig, build_model, collate, load_model, make_local_queries, make_sample,
-    save_model, train,
+    predict, save_model, train,
 )
 from labelfactory.models.checkpoint import list_checkpoints, load_latest_checkpoint
 from labelfactory.models.train import batch_for_step, lr_factor
@@ -97,7 +97,7 @@ def test_model_file_round_trip(tmp_path):
     loaded = load_model(path)
     assert type(loaded).__name__ == "BEVTeacher" and loaded.cfg == TEACHER and not loaded.training
     batch = teacher_batches()[0]
-    a, b = teacher.predict(batch)[0], loaded.predict(batch)[0]
+    a, b = predict(teacher, batch)[0], predict(loaded, batch)[0]
     np.testing.assert_array_equal(a.refined.boxes, b.refined.boxes)
     np.testing.assert_array_equal(a.detections.scores, b.detections.scores)
     student = build_model(STUDENT, 0)

@@ -8,7 +8,8 @@ import torch
 
 from labelfactory.classes import CLASS_INDEX
 from labelfactory.models import TeacherConfig, TrainConfig, build_model, collate, make_local_queries, train
-from labelfactory.models.teacher import apply_correction, encode_correction
+from labelfactory.models.box_coder import apply_correction, encode_correction
+from labelfactory.models.teacher_decode import out_of_fold, refine
 from labelfactory.models.cover import ReturnExtremes
 from labelfactory.models.transfer import COVER_REACHES, OutOfFold, TransferCalibration, calibrate, ensemble, scale_correction
 from tests.models.test_teacher import sample
@@ -132,13 +133,13 @@ def test_refine_gives_unseen_classes_only_the_calibrated_part():
     batches = [collate([sample(2 * i, cfg, _gbs_shifted), sample(2 * i + 1, cfg, _gbs_shifted)]) for i in range(2)]
     model = build_model(cfg, 0)
     train(model, batches, TrainConfig(steps=30, lr=5e-3, warmup_steps=5))
-    oof = model.out_of_fold(batches[0])
+    oof = out_of_fold(model, batches[0])
     assert len(oof.labels) > 0 and not np.isin(oof.labels, [CLASS_INDEX["truck"]]).any()
     held = collate([sample(100, cfg, lambda gt, n: make_local_queries(gt[:2] + [0.4, 0, 0, 0, 0, 0, 0.0], ["truck", "car"]))])
-    full = model.refine(held)[0].boxes
+    full = refine(model, held)[0].boxes
     model.set_transfer(TransferCalibration(0.0, 0.0, 0.0, 1.0))
     assert model.transfer_calibration == TransferCalibration(0.0, 0.0, 0.0, 1.0)
-    gated = model.refine(held)[0].boxes
+    gated = refine(model, held)[0].boxes
     np.testing.assert_allclose(gated[0], held.local[0].boxes[0], atol=1e-12)  # unseen truck: left as GBS made it
     np.testing.assert_allclose(gated[1], full[1], atol=1e-12)  # seen car: the full correction
     assert not np.allclose(full[0], gated[0])
@@ -175,7 +176,7 @@ def test_out_of_fold_rows_come_from_the_probe_that_held_their_class_out():
     cfg = TeacherConfig.tiny(unseen_classes=("truck",))
     model = build_model(cfg, 0)
     batch = collate([sample(3, cfg, _gbs_shifted, n=6)])
-    oof = model.out_of_fold(batch)
+    oof = out_of_fold(model, batch)
     model.eval()
     with torch.no_grad():
         out = model(batch).local
@@ -196,4 +197,4 @@ def test_without_probes_unseen_classes_get_the_local_streams_own_correction():
     with torch.no_grad():
         out = model(held).local
     own = apply_correction(held.local[0].boxes, out.correction.double().numpy(), np.ones(1, bool), cfg.max_log_scale)
-    np.testing.assert_allclose(model.refine(held)[0].boxes, own, atol=1e-6)  # flip_threshold 0: always flipped
+    np.testing.assert_allclose(refine(model, held)[0].boxes, own, atol=1e-6)  # flip_threshold 0: always flipped
