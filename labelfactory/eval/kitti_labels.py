@@ -27,6 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
+from labelfactory.boxes import Boxes
 from labelfactory.classes import CLASS_INDEX
 from labelfactory.data.frame import Camera
 from labelfactory.data.kitti import KITTI_TYPE_MAP
@@ -209,13 +210,13 @@ def parse_kitti_labels(text: str, where: str = "KITTI labels") -> KittiLabels:
     )
 
 
-def read_kitti_labels(path: str | Path, lidar2rect: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A label file as LiDAR ``boxes (N, 7)``, ``names (N,)`` ('' for DontCare/Misc/Tram) and
-    ``scores (N,)`` (NaN without a score column)."""
+def read_kitti_labels(path: str | Path, lidar2rect: np.ndarray) -> Boxes:
+    """A label file as LiDAR :class:`~labelfactory.boxes.Boxes`: ``boxes`` (N, 7), ``classes`` (N,)
+    str ('' for DontCare/Misc/Tram) and ``scores`` (N,) (NaN without a score column)."""
     path = Path(path)
     try:
         text = path.read_text()
     except FileNotFoundError:
         raise DataError("label file not found", where=path, fix="check the path") from None
     labels = parse_kitti_labels(text, where=str(path))
-    return kitti_to_boxes(labels, lidar2rect), labels.name, labels.score
+    return Boxes(kitti_to_boxes(labels, lidar2rect), classes=labels.name, scores=labels.score)

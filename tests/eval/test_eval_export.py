@@ -162,7 +162,8 @@ def test_kitti_round_trip_on_real_calibration(tmp_path):
     path = tmp_path / "000076.txt"
     written = write_kitti_labels(path, boxes, names, camera, lidar2rect, scores, decimals=9)
     assert written.all()  # all in front of the camera
-    back, back_names, back_scores = read_kitti_labels(path, lidar2rect)
+    read = read_kitti_labels(path, lidar2rect)
+    back, back_names, back_scores = read.boxes, read.classes, read.scores
     np.testing.assert_allclose(back[:, :6], boxes[:, :6], atol=1e-6)
     np.testing.assert_allclose(normalize_yaw(back[:, 6] - boxes[:, 6]), 0.0, atol=1e-6)
     np.testing.assert_array_equal(back_names, names)
@@ -200,7 +201,8 @@ def test_kitti_visibility_types_and_default_precision(tmp_path):
     assert keep.tolist() == [True, False]
     lines = (tmp_path / "a.txt").read_text().splitlines()
     assert len(lines) == 1 and lines[0].split()[0] == "bus" and len(lines[0].split()) == 15
-    back, names, scores = read_kitti_labels(tmp_path / "a.txt", lidar2rect)
+    read = read_kitti_labels(tmp_path / "a.txt", lidar2rect)
+    back, names, scores = read.boxes, read.classes, read.scores
     assert names.tolist() == ["bus"] and np.isnan(scores).all()
     np.testing.assert_allclose(back[0, :6], boxes[0, :6], atol=2e-4)  # 4 decimals
     labels, _ = boxes_to_kitti(boxes, ["bicycle", "car"], camera, lidar2rect)
