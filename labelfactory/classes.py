@@ -72,7 +72,7 @@ def check_class(name: str, where: str | None = None) -> str:
         raise UnknownClassError(
             f"unknown class {name!r}",
             where=where,
-            fix=f"use one of {', '.join(CLASSES)} (or map the dataset name in labelfactory.classes)",
+            fix=f"use one of {', '.join(CLASSES)} (or map the dataset name in its adapter's CategoryMap)",
         )
     return name
 

@@ -1,1 +1,2 @@
-"""Frame model and dataset adapters (nuscenes, nuscenes-info, kitti, synthetic)."""
+"""Frame model, LiDAR formats and the dataset kinds: each module defining ``ADAPTER`` is one
+(:mod:`~labelfactory.data.adapters` collects them)."""

@@ -10,7 +10,8 @@
 
 Every backend implements :class:`~labelfactory.detectors.base.Detector2D` and returns a
 :class:`~labelfactory.detectors.base.Detections2D`; :func:`~labelfactory.detectors.base.finalize`
-applies clipping, the score floor, per camera and class NMS and the row order.
+applies clipping, the score floor, per camera and class NMS and the row order. A backend module
+registers itself with ``BACKEND = Backend(...)`` (:mod:`~labelfactory.detectors.registry`).
 """
 
 from labelfactory.detectors.base import Detections2D, Detector2D, finalize, stable_hash64
