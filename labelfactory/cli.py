@@ -124,8 +124,7 @@ def status(config: ConfigOpt = None, set_: SetOpt = None):
         table.add_column(col)
     for name, ps in plans.items():
         done = sum(p.fresh for p in ps)
-        failed_dir = runner.stage_dir(name) / "_manifest" / "_failed"
-        failed = (len(list(failed_dir.glob("*.json"))) if failed_dir.exists() else 0) + runner.failed_frames(name)
+        failed = len(runner.store.shard_failures(name)) + runner.failed_frames(name)
         reasons = sorted({p.reason for p in ps if not p.fresh})
         table.add_row(name, str(done), str(len(ps)), str(len(ps) - done), str(failed), ", ".join(reasons))
     console.print(table)
@@ -167,18 +166,9 @@ def synth(
 @handle_errors
 def show_config(config: ConfigOpt = None, set_: SetOpt = None):
     """Print the effective configuration (defaults when no file is given) as TOML."""
-    import tomli_w
+    from labelfactory.config import config_toml
 
-    from labelfactory.config import config_to_dict
-
-    cfg = _load(config, set_)
-
-    def strip_none(o):
-        if isinstance(o, dict):
-            return {k: strip_none(v) for k, v in o.items() if v is not None}
-        return o
-
-    typer.echo(tomli_w.dumps(strip_none(config_to_dict(cfg))))
+    typer.echo(config_toml(_load(config, set_)))
 
 
 report_app = typer.Typer(no_args_is_help=True, help="Quality reports (Markdown + JSON + PNG) of a run's labels.")
@@ -266,7 +256,10 @@ def viz(
     from labelfactory.report.run import render_run
 
     cfg = _load(config, set_)
-    out = out or Path(cfg.run.dir) / "viz"
+    if out is None:
+        from labelfactory.store.run import RunStore
+
+        out = RunStore(cfg.run.dir).viz_dir()
     paths = render_run(cfg, stage or None, out, frames=frame, count=frames, cameras=cameras)
     console.print(f"wrote {len(paths)} PNG(s) to {out}")
 

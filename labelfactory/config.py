@@ -118,14 +118,17 @@ def _config_model() -> type[BaseModel]:
     return create_model("RunConfig", __config__=ConfigDict(extra="forbid"), **fields)
 
 
-_MODEL: type[BaseModel] | None = None
+_MODELS: dict[tuple[str, ...], type[BaseModel]] = {}
 
 
 def config_model() -> type[BaseModel]:
-    global _MODEL
-    if _MODEL is None:
-        _MODEL = _config_model()
-    return _MODEL
+    """The run config model of the registered stages (one section each; plugins included)."""
+    from labelfactory.stages import all_stages
+
+    key = tuple(all_stages())
+    if key not in _MODELS:
+        _MODELS[key] = _config_model()
+    return _MODELS[key]
 
 
 def _parse_value(text: str) -> Any:
@@ -197,22 +200,25 @@ def config_from_dict(data: dict) -> BaseModel:
     return config_model().model_validate(data)
 
 
+def strip_none(obj: Any) -> Any:
+    """``obj`` without None values in its dicts (recursively; TOML has no null)."""
+    if isinstance(obj, dict):
+        return {k: strip_none(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, list):
+        return [strip_none(v) for v in obj]
+    return obj
+
+
+def config_toml(cfg: BaseModel) -> str:
+    """The effective config as TOML text (None values omitted)."""
+    return tomli_w.dumps(strip_none(config_to_dict(cfg)))
+
+
 def write_config(cfg: BaseModel, path: str | Path) -> None:
-    """Write the effective config as TOML (None values are omitted, TOML has no null)."""
+    """Write the effective config as TOML, atomically (temp name, fsync, rename)."""
+    from labelfactory.store.atomic import write_bytes_atomic
 
-    def strip_none(obj):
-        if isinstance(obj, dict):
-            return {k: strip_none(v) for k, v in obj.items() if v is not None}
-        if isinstance(obj, list):
-            return [strip_none(v) for v in obj]
-        return obj
-
-    text = tomli_w.dumps(strip_none(config_to_dict(cfg)))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    write_bytes_atomic(path, config_toml(cfg).encode())
 
 
 def canonical_hash(obj: Any) -> str:

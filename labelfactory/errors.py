@@ -63,3 +63,10 @@ class PartialRunError(LabelFactoryError):
     """Some frames failed and were skipped (``--on-error skip``); rerun to retry them."""
 
     exit_code = 3
+
+
+def error_text(exc: BaseException) -> str:
+    """An error's text without its fix line: ``where: message`` for domain errors, ``repr`` otherwise."""
+    if isinstance(exc, LabelFactoryError):
+        return f"{exc.where}: {exc.message}" if exc.where else exc.message
+    return repr(exc)

@@ -58,7 +58,7 @@ def run_frame(ctx: FrameContext) -> pa.Table:
 STAGE = Stage(
     name="ingest",
     version="2",
-    kind="map",
+    kind="source",
     config_type=IngestConfig,
     inputs=(),
     schema=FRAMES,

@@ -21,7 +21,7 @@ from labelfactory.eval.nuscenes import DetectionMetrics, evaluate
 from labelfactory.eval.tables import per_class_table, summary_table
 from labelfactory.geometry.boxes import transform_points
 from labelfactory.schemas.codecs import box_array
-from labelfactory.store.shards import read_stage
+from labelfactory.store.run import RunStore
 
 
 def _boxes(tbl: pa.Table) -> np.ndarray:
@@ -66,18 +66,14 @@ def eval_tables(frames_tbl: pa.Table, pred: pa.Table, frames: list[str] | None =
 def eval_stage(config, stage: str, out_dir: Path | None = None, frames: list[str] | None = None,
                exclude_sources: tuple[str, ...] = ("gt",)) -> tuple[DetectionMetrics, dict[str, Path]]:
     """Evaluate ``stage`` of a run; writes ``metrics.json`` and ``metrics.md`` into ``out_dir``."""
-    run_dir = Path(config.run.dir)
-    for name in ("ingest", stage):
-        if not (run_dir / name).is_dir():
-            raise StageError(f"stage {name} has no output in this run", where=run_dir / name,
-                             fix=f"run it first: labelfactory run --until {stage}")
-    frames_tbl = read_stage(run_dir / "ingest")
-    pred = read_stage(run_dir / stage)
+    store = RunStore(config.run.dir)
+    frames_tbl = store.read_table("ingest")
+    pred = store.read_table(stage)
     if "source" in pred.column_names and exclude_sources:
         pred = pred.filter(pc.invert(pc.is_in(pred["source"], pa.array(list(exclude_sources)))))
     metrics = eval_tables(frames_tbl, pred, frames)
     split = config.classes.split_obj()
-    out_dir = Path(out_dir or run_dir / "reports" / f"eval_{stage}")
+    out_dir = Path(out_dir or store.reports_dir(f"eval_{stage}"))
     out_dir.mkdir(parents=True, exist_ok=True)
     md = f"# nuScenes detection metrics: {stage}\n\n{summary_table(metrics, split)}\n\n{per_class_table(metrics, split)}\n"
     (out_dir / "metrics.md").write_text(md)

@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import threading
 import time
 from dataclasses import dataclass, field
@@ -33,7 +32,7 @@ from labelfactory.eval.run import eval_tables
 from labelfactory.eval.tables import comparison_table
 from labelfactory.experiments.pool import val_frames
 from labelfactory.runtime.runner import Runner
-from labelfactory.store.shards import read_stage
+from labelfactory.store.run import RunStore
 
 #: Stages a variant recomputes; every other stage is shared with the base run.
 VARIANT_STAGES: tuple[str, ...] = ("student", "predict")
@@ -115,17 +114,6 @@ class PeakMemory:
         self.peak = max(self.peak, self.rss_mb())
 
 
-def link_stage_dirs(base: Path, target: Path, stages: list[str]) -> None:
-    """Make ``target/<stage>`` a hard-linked copy of ``base/<stage>`` for each stage (``cp -al``)."""
-    target.mkdir(parents=True, exist_ok=True)
-    for name in stages:
-        src, dst = base / name, target / name
-        if dst.exists():
-            shutil.rmtree(dst)
-        if src.is_dir():
-            shutil.copytree(src, dst, copy_function=os.link)
-
-
 def variant_config(config, variant: Variant, run_dir: Path):
     data = apply_overrides(config_to_dict(config), [*variant.overrides, f'run.dir="{run_dir}"'])
     return config_from_dict(data)
@@ -154,7 +142,8 @@ def run_ablation(config, variants: tuple[Variant, ...] = VARIANTS, out_dir: Path
     with PeakMemory() as base_mem:
         _run(config, console, only=shared)
     base_seconds = time.time() - t0
-    frames_tbl = read_stage(base / "ingest")
+    base_store = RunStore(base)
+    frames_tbl = base_store.read_table("ingest")
     frames = val_frames(frames_tbl, config.holdout)
     if not frames:
         raise StageError("no held-out frames to evaluate on", where="holdout.val_fraction",
@@ -162,20 +151,22 @@ def run_ablation(config, variants: tuple[Variant, ...] = VARIANTS, out_dir: Path
     split = config.classes.split_obj()
     results = []
     for variant in variants:
-        vdir = base / "ablation" / variant.name
-        link_stage_dirs(base, vdir, shared)
+        vstore = base_store.experiment_store("ablation", variant.name)
+        for name in shared:
+            vstore.share_stage(base_store, name)
+        vdir = vstore.root
         vcfg = variant_config(config, variant, vdir)
         t0 = time.time()
         with PeakMemory() as mem:
             _run(vcfg, console, until="predict")  # shared stages are fresh links; student and predict run
         seconds = time.time() - t0
-        metrics = eval_tables(frames_tbl, read_stage(vdir / "predict"), frames)
-        info = json.loads((vdir / "student" / "artifact" / "model.json").read_text())
+        metrics = eval_tables(frames_tbl, vstore.read_table("predict"), frames)
+        info = vstore.read_artifact_info("student")
         results.append(VariantResult(variant, vdir, metrics, seconds, mem.peak, info))
     table = comparison_table({r.variant.label: r.metrics for r in results}, split)
     md = _markdown(config, results, table, len(frames), base_seconds, base_mem.peak)
     summary = _summary(config, results, len(frames), base_seconds, base_mem.peak)
-    out_dir = Path(out_dir or base / "reports" / "ablation")
+    out_dir = Path(out_dir or base_store.reports_dir("ablation"))
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out_dir / "ablation.md", "json": out_dir / "ablation.json"}
     paths["markdown"].write_text(md)

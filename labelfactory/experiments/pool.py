@@ -38,7 +38,7 @@ from labelfactory.report import proposal_report
 from labelfactory.report.model import ProposalReport
 from labelfactory.schemas import LABELS
 from labelfactory.schemas.codecs import box_array, read_boxes
-from labelfactory.store.shards import read_stage
+from labelfactory.store.run import RunStore
 
 #: Pool sources in report order.
 POOL_SOURCES: tuple[str, ...] = ("gbs", "local", "global", "fused")
@@ -52,10 +52,7 @@ def val_frames(frames_tbl: pa.Table, holdout) -> list[str]:
 
 
 def _read(run_dir: Path, stage: str) -> pa.Table:
-    if not (run_dir / stage).is_dir():
-        raise StageError(f"stage {stage} has no output in this run", where=run_dir / stage,
-                         fix="run the pool first: labelfactory run --until fuse")
-    return read_stage(run_dir / stage)
+    return RunStore(run_dir).read_table(stage)
 
 
 def pool_sources(run_dir: Path, split: Split) -> dict[str, pa.Table]:
@@ -259,13 +256,13 @@ def pool_report(config, out_dir: Path | None = None) -> tuple[str, dict]:
         rows.append(_row(name, rep))
     paired = paired_refinement(sources["gbs"], sources["local"], gt, frames)
     all_classes = all_class_rectification(run_dir, frames_tbl, _read(run_dir, "gbs"), frames)
-    info = run_dir / "teacher" / "artifact" / "model.json"
-    transfer = json.loads(info.read_text()).get("transfer") if info.exists() else None
+    store = RunStore(run_dir)
+    transfer = store.read_artifact_info("teacher").get("transfer") if store.has_output("teacher") else None
     md = _markdown(rows, paired, all_classes, transfer, split, len(frames), run_dir)
     result = {"run": str(run_dir), "split": split.name, "unseen": list(split.unseen), "frames": len(frames),
               "sources": rows, "paired_refinement": paired, "all_class_rectification": all_classes,
               "transfer_calibration": transfer}
-    out_dir = Path(out_dir or run_dir / "reports" / "pool")
+    out_dir = Path(out_dir or store.reports_dir("pool"))
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "pool.md").write_text(md)
     result = _nan_to_none(result)

@@ -14,15 +14,11 @@ import pyarrow.compute as pc
 from labelfactory.data.rows import frame_from_row, gt_table
 from labelfactory.errors import StageError
 from labelfactory.eval.constants import CVPR_2019_CLASS_RANGE
-from labelfactory.store.shards import read_stage
+from labelfactory.store.run import RunStore
 
 
 def _stage_table(run_dir: Path, stage: str) -> pa.Table:
-    path = run_dir / stage
-    if not path.is_dir():
-        raise StageError(f"stage {stage} has no output in this run", where=path,
-                         fix=f"run it first: labelfactory run --until {stage}")
-    return read_stage(path)
+    return RunStore(run_dir).read_table(stage)
 
 
 def _wide_console():
@@ -36,7 +32,7 @@ def _wide_console():
 def detector_name(run_dir: Path) -> str:
     """The detect2d backend of a run ('simulated', 'hf:<model>', ...), or 'not stated'."""
     try:
-        dets = read_stage(run_dir / "detect2d", columns=["detector"])
+        dets = RunStore(run_dir).read_table("detect2d", columns=["detector"])
     except Exception:  # noqa: BLE001 - no detect2d output: nothing to state
         return "not stated"
     names = sorted(set(dets.column("detector").to_pylist()))
@@ -61,7 +57,7 @@ def report_stage(config, stage: str, out_dir: Path | None = None, title: str | N
         notes.append("2D detections: SIMULATED (projected GT with a noise model, not a real detector)")
     report = proposal_report(gt_table(frames_tbl), labels, config.classes.split_obj(), frames=frame_ids,
                              class_range=dict(CVPR_2019_CLASS_RANGE), detector=detector)
-    out_dir = Path(out_dir or run_dir / "reports" / stage)
+    out_dir = Path(out_dir or RunStore(run_dir).reports_dir(stage))
     rows = {r["frame_id"]: r for r in frames_tbl.to_pylist()}
     points = lidar2ego = None
     embed: list[Path] = []

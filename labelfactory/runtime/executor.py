@@ -10,18 +10,37 @@ from __future__ import annotations
 import functools
 import logging
 import os
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Protocol
 
 from labelfactory.errors import LabelFactoryError
 
 log = logging.getLogger(__name__)
 
 
+class Executor(Protocol):
+    """What the runner needs of an executor.
+
+    ``run`` yields ``(task, result or exception)`` as tasks finish. ``concurrent``: tasks are in
+    flight at once, so the runner reads every result before stopping on a failure (work already
+    running still writes its shard); a non-concurrent executor may be left at the first failure.
+    ``can_place(resources)``: some worker advertises ``resources``, so a resource-tagged fit stage
+    is sent there instead of running in the driver.
+    """
+
+    concurrent: bool
+
+    def run(self, fn: Callable, tasks: list, keys: list[str], resources: dict | None = None) -> Iterator[tuple[Any, Any]]: ...
+
+    def can_place(self, resources: dict) -> bool: ...
+
+    def close(self) -> None: ...
+
+
 class SerialExecutor:
     """Runs tasks one after another in this process. ``retries`` applies to unexpected errors only:
     a :class:`LabelFactoryError` (bad input) is deterministic and not retried."""
 
-    name = "serial"
+    concurrent = False
 
     def __init__(self, retries: int = 0):
         self.retries = retries
@@ -38,6 +57,9 @@ class SerialExecutor:
                 except Exception as exc:  # noqa: BLE001 - reported to the caller, never swallowed
                     if attempt == self.retries:
                         yield task, exc
+
+    def can_place(self, resources: dict) -> bool:
+        return False
 
     def close(self) -> None:
         pass
@@ -56,7 +78,7 @@ class DaskExecutor:
     """Runs tasks on dask.distributed: an existing scheduler (``address``, or the
     ``DASK_SCHEDULER_ADDRESS`` env var) or a LocalCluster of ``workers`` processes with one thread each."""
 
-    name = "dask"
+    concurrent = True
 
     def __init__(self, address: str | None = None, workers: int = 2, retries: int = 1):
         from distributed import Client, LocalCluster
@@ -86,6 +108,9 @@ class DaskExecutor:
     @property
     def address(self) -> str:
         return self.client.scheduler.address
+
+    def can_place(self, resources: dict) -> bool:
+        return bool(resources) and self.has_resources(resources)
 
     def has_resources(self, resources: dict) -> bool:
         """Does some worker advertise every one of ``resources``?"""

@@ -1,104 +1,97 @@
-"""Fit stages: read all input shards (streaming), write one artifact directory atomically.
+"""Fit stages: read every input shard (streaming), write one artifact directory atomically.
 
 ``<stage>/artifact/`` is replaced only when ``fit`` returns; ``<stage>/_work/<key>/`` survives a
 crash so training resumes from its last good checkpoint. The record's sha256 is the artifact's
-content hash, the fingerprint downstream stages key on.
+content hash, the fingerprint downstream stages key on. Everything here goes through the
+:class:`~labelfactory.store.run.RunStore`; a worker needs only the run directory, the config and
+the planned key (:class:`FitTask`).
 """
 
 from __future__ import annotations
 
 import os
 import time
-import uuid
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Iterator
 
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from labelfactory.config import canonical_hash
 from labelfactory.data.frame import Frame
 from labelfactory.data.rows import frame_from_row
 from labelfactory.runtime.stage import FitContext, Stage
 from labelfactory.schemas import FRAMES
-from labelfactory.store.manifest import ShardRecord, read_record, read_records, write_record
-from labelfactory.store.shards import read_shard
-
-
-def _iter_frames(runner) -> Iterator[tuple[str, list[Frame]]]:
-    for shard, rec in sorted(read_records(runner.stage_dir("ingest")).items()):
-        tbl = read_shard(runner.stage_dir("ingest") / rec.file, FRAMES, stage="ingest")
-        yield rec.shard, [frame_from_row(r) for r in tbl.to_pylist()]
+from labelfactory.store.manifest import ShardKey
+from labelfactory.store.run import RunStore
 
 
 @dataclass
 class FitTask:
-    """A fit stage as a picklable task (config as a dict, the planned key)."""
+    """A fit stage as a picklable task: the run directory, the config as a dict, the planned key."""
 
+    run_dir: str
     config: dict
     stage: str
     key: dict
 
 
 def execute_fit_task(task: FitTask) -> dict:
-    """Run a fit stage on a dask worker: rebuild the runner there and train into the run dir."""
+    """Run a fit stage on a dask worker, training into the run directory."""
     from labelfactory.config import config_from_dict
-    from labelfactory.runtime.runner import FIT_SHARD, Runner, ShardPlan
-    from labelfactory.store.manifest import ShardKey
+    from labelfactory.stages import all_stages
 
-    runner = Runner(config_from_dict(task.config))
-    plan = ShardPlan(FIT_SHARD, [], ShardKey(**task.key), False, "submitted")
-    execute_fit(runner, runner.stages[task.stage], plan)
+    stages = all_stages()
+    execute_fit(RunStore(task.run_dir), stages, stages[task.stage], config_from_dict(task.config), ShardKey(**task.key))
     return {"stage": task.stage, "pid": os.getpid()}
 
 
-def execute_fit(runner, stage: Stage, plan) -> None:
-    from labelfactory.runtime.runner import FIT_SHARD, artifact_hash, remove_tree
+class _StageReader:
+    """Per-frame rows of upstream sharded stages, in the source stage's shard order; one upstream
+    shard in memory at a time (a scene shard spanning two frame groups is read once per group)."""
 
-    t0 = time.time()
-    stage_dir = runner.stage_dir(stage.name)
-    work = stage_dir / "_work" / canonical_hash(plan.key.__dict__)[:16]
-    work.mkdir(parents=True, exist_ok=True)
-    tmp = stage_dir / f".artifact.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir(parents=True)
+    def __init__(self, store: RunStore, stages: dict[str, Stage]):
+        self.store, self.stages = store, stages
+        self.source = next(n for n, s in stages.items() if s.kind == "source")
 
-    def read(name: str) -> Iterator[tuple[Frame, pa.Table]]:
-        up = runner.stages[name]
-        for shard, frames in _iter_frames(runner):
-            rec = read_record(runner.stage_dir(name), shard)
-            if rec is None:
-                continue
-            tbl = read_shard(runner.stage_dir(name) / rec.file, up.schema, stage=name)
-            failed = {f["frame_id"] for f in rec.failed}
-            for fr in frames:
-                if fr.frame_id in failed:
+    def frame_groups(self) -> Iterator[list[Frame]]:
+        for _, rec in sorted(self.store.records(self.source).items()):
+            tbl = self.store.read_shard(self.source, rec.shard, FRAMES)
+            yield [frame_from_row(r) for r in tbl.to_pylist()]
+
+    def frames(self) -> Iterator[Frame]:
+        for group in self.frame_groups():
+            yield from group
+
+    def read(self, name: str) -> Iterator[tuple[Frame, pa.Table]]:
+        records = self.store.records(name)
+        shard_of = {f: r.shard for r in records.values() for f in r.frames}
+        failed = {f["frame_id"] for r in records.values() for f in r.failed}
+        schema = self.stages[name].schema
+        loaded: tuple[str, pa.Table] | None = None
+        for group in self.frame_groups():
+            for fr in group:
+                shard = shard_of.get(fr.frame_id)
+                if shard is None or fr.frame_id in failed:
                     continue
+                if loaded is None or loaded[0] != shard:
+                    loaded = (shard, self.store.read_shard(name, shard, schema))
+                tbl = loaded[1]
                 yield fr, tbl.filter(pc.equal(tbl["frame_id"], fr.frame_id))
 
-    def frames() -> Iterator[Frame]:
-        for _, frs in _iter_frames(runner):
-            yield from frs
 
-    ctx = FitContext(
-        cfg=getattr(runner.config, stage.name),
-        config=runner.config,
-        out_dir=tmp,
-        work_dir=work,
-        artifacts={n: runner.stage_dir(n) / FIT_SHARD for n in stage.inputs if runner.stages[n].kind == "fit"},
-        read=read,
-        frames=frames,
-    )
-    try:
-        stage.fit(ctx)
-        final = stage_dir / FIT_SHARD
-        old = stage_dir / f".artifact.old-{uuid.uuid4().hex[:8]}"
-        if final.exists():
-            os.replace(final, old)
-        os.replace(tmp, final)
-        remove_tree(old)
-    finally:
-        remove_tree(tmp)
-    rec = ShardRecord(stage=stage.name, shard=FIT_SHARD, key=plan.key, frames=[], rows=0, file=FIT_SHARD,
-                      sha256=artifact_hash(stage_dir / FIT_SHARD), seconds=time.time() - t0)
-    write_record(stage_dir, rec)
+def execute_fit(store: RunStore, stages: dict[str, Stage], stage: Stage, config, key: ShardKey) -> None:
+    """Train ``stage`` into ``store`` for the planned ``key`` and record its artifact."""
+    t0 = time.time()
+    reader = _StageReader(store, stages)
+    with store.new_artifact(stage.name) as out_dir:
+        stage.fit(FitContext(
+            cfg=getattr(config, stage.name),
+            config=config,
+            out_dir=out_dir,
+            work_dir=store.work_dir(stage.name, key),
+            artifacts={n: store.artifact_dir(n) for n in stage.inputs if stages[n].kind == "fit"},
+            read=reader.read,
+            frames=reader.frames,
+        ))
+    store.record_artifact(stage.name, key, seconds=time.time() - t0)
+

@@ -2,11 +2,14 @@
 
 A stage is declared once, in its module under ``stages/``, as a :class:`Stage`:
 
-* **map** stages (ingest, detect2d, gbs, match, refine, fuse, ...) provide ``run_frame``: a pure
-  function from one frame's inputs to a ``pyarrow.Table`` in the stage's schema. The runtime
-  groups frames into shards (fixed groups of frames, the same partition for every map stage),
-  calls ``setup`` once per shard (load a model, build lookup tables), concatenates the frame
-  tables, writes one Parquet shard atomically and records a manifest entry.
+* **source** stage (ingest, exactly one): ``run_frame`` builds one frame's row of the frame index
+  from the dataset adapter; its shards (fixed groups of frames) are the partition of every map stage.
+* **map** stages (detect2d, gbs, match, refine, fuse, ...) provide ``run_frame``: a pure function
+  from one frame's inputs to a ``pyarrow.Table`` in the stage's schema. The runtime calls ``setup``
+  once per shard (load a model, build lookup tables), concatenates the frame tables, writes one
+  Parquet shard atomically and records a manifest entry.
+* **scene** stages (tracking) provide ``run_scene``: a pure function from all frames of one scene,
+  in time order, to one table; one task and one shard per scene.
 * **fit** stages (teacher, student) provide ``fit``: read all shards of their inputs and write
   one artifact directory (checkpoints) atomically.
 
@@ -18,7 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Literal
+from typing import Any, Callable, Generic, Iterator, Literal, TypeVar
 
 import pyarrow as pa
 from pydantic import BaseModel
@@ -26,24 +29,53 @@ from pydantic import BaseModel
 from labelfactory.data.frame import Frame
 
 
-@dataclass
-class FrameContext:
-    """Everything a map stage may read for one frame.
+StageKind = Literal["source", "map", "scene", "fit"]
+#: Kinds whose output is Parquet shards of frames (the others write one artifact).
+SHARDED_KINDS: tuple[str, ...] = ("source", "map", "scene")
+C = TypeVar("C", bound=BaseModel)
 
-    ``cfg``: the stage's own config section. ``config``: the whole run config (read-only; use
-    ``config.classes`` for the split). ``frame``: the frame (sensor data loaded lazily via
-    ``frame.points()``). ``inputs``: for each upstream *map* stage, that stage's rows of this frame
-    (a ``pa.Table``, possibly empty). ``artifacts``: for each upstream *fit* stage, its artifact
-    directory. ``state``: whatever ``Stage.setup`` returned for this shard.
+
+@dataclass
+class FrameContext(Generic[C]):
+    """Everything a source or map stage may read for one frame.
+
+    ``cfg``: the stage's own config section. ``config``: the whole run config (read-only).
+    ``split``: the run's seen/unseen class split. ``frame``: the frame (sensor data loaded lazily
+    via ``frame.points()``). ``inputs``: for each upstream sharded stage, that stage's rows of this
+    frame (a ``pa.Table``, possibly empty). ``artifacts``: for each upstream *fit* stage, its
+    artifact directory. ``state``: whatever ``Stage.setup`` returned for this task.
     """
 
     frame_id: str
     frame: Frame
-    cfg: BaseModel
+    cfg: C
     config: Any
     inputs: dict[str, pa.Table]
     artifacts: dict[str, Path]
     state: Any = None
+
+    @property
+    def split(self):
+        return self.config.classes.split_obj()
+
+
+@dataclass
+class SceneContext(Generic[C]):
+    """Everything a scene stage may read for one scene: ``frames`` in time order (timestamp, then
+    frame id), ``inputs`` each upstream sharded stage's rows of all those frames; the rest as in
+    :class:`FrameContext`."""
+
+    scene_id: str
+    frames: list[Frame]
+    cfg: C
+    config: Any
+    inputs: dict[str, pa.Table]
+    artifacts: dict[str, Path]
+    state: Any = None
+
+    @property
+    def split(self):
+        return self.config.classes.split_obj()
 
 
 @dataclass
@@ -82,11 +114,12 @@ class Stage:
 
     name: str
     version: str
-    kind: Literal["map", "fit"]
+    kind: StageKind
     config_type: type[BaseModel]
     inputs: tuple[str, ...] = ()
     schema: pa.Schema | None = None
     run_frame: Callable[[FrameContext], pa.Table] | None = None
+    run_scene: Callable[[SceneContext], pa.Table] | None = None
     setup: Callable[[BaseModel, Any, dict[str, Path]], Any] | None = None
     fit: Callable[[FitContext], None] | None = None
     uses: tuple[str, ...] = ("classes",)
@@ -96,7 +129,17 @@ class Stage:
     description: str = ""
 
     def __post_init__(self) -> None:
-        if self.kind == "map" and (self.run_frame is None or self.schema is None):
-            raise TypeError(f"map stage {self.name} needs run_frame and schema")
-        if self.kind == "fit" and self.fit is None:
-            raise TypeError(f"fit stage {self.name} needs fit")
+        needs = {"source": ("run_frame", "schema"), "map": ("run_frame", "schema"),
+                 "scene": ("run_scene", "schema"), "fit": ("fit",)}
+        if self.kind not in needs:
+            raise TypeError(f"stage {self.name}: unknown kind {self.kind!r} (one of {', '.join(needs)})")
+        missing = [a for a in needs[self.kind] if getattr(self, a) is None]
+        if missing:
+            raise TypeError(f"{self.kind} stage {self.name} needs {' and '.join(missing)}")
+        if self.kind == "source" and self.inputs:
+            raise TypeError(f"source stage {self.name} reads no other stage")
+
+    @property
+    def sharded(self) -> bool:
+        """Does the stage write Parquet shards of frames (source, map, scene)?"""
+        return self.kind in SHARDED_KINDS

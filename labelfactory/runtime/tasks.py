@@ -1,4 +1,9 @@
-"""Shard tasks: what runs on a worker. Pure functions of a small picklable :class:`ShardTask`."""
+"""Shard tasks: what runs on a worker. Pure functions of a small picklable :class:`ShardTask`.
+
+A task of a source or map stage runs ``run_frame`` per frame; a task of a scene stage runs
+``run_scene`` once over the scene's frames (:data:`RUNNERS`, by stage kind). Either way the task
+writes its own shard and record through the :class:`~labelfactory.store.run.RunStore`.
+"""
 
 from __future__ import annotations
 
@@ -10,9 +15,11 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from labelfactory.errors import LabelFactoryError, StageError
-from labelfactory.store.manifest import ShardKey, ShardRecord, write_record
-from labelfactory.store.shards import read_shard, shard_filename, write_shard
+from labelfactory.errors import LabelFactoryError, StageError, error_text
+from labelfactory.runtime.stage import FrameContext, SceneContext, Stage
+from labelfactory.store.manifest import ShardKey, ShardRecord
+from labelfactory.store.run import RunStore
+from labelfactory.store.shards import read_shard
 
 STAGE_META = "labelfactory.stage"
 
@@ -27,7 +34,7 @@ class ShardTask:
     frames: list[str]
     key: dict
     config: dict
-    upstream_files: dict[str, str] = field(default_factory=dict)
+    upstream_files: dict[str, list[str]] = field(default_factory=dict)  # stage -> shard files covering the frames
     artifacts: dict[str, str] = field(default_factory=dict)
     on_error: str = "fail"
     excluded: list[dict] = field(default_factory=list)  # frames failed upstream: {frame_id, error, message}
@@ -50,10 +57,13 @@ def _rebuild_failed(message, where, fix, frame_id, error):
     return FrameFailed(message, where=where, fix=fix, frame_id=frame_id, error=error)
 
 
-def _rows_of(table: pa.Table, frame_id: str) -> pa.Table:
+def _rows_of(table: pa.Table, frame_ids: list[str]) -> pa.Table:
+    """Rows of ``frame_ids`` (one id: equality, as fast as a filter gets; several: membership)."""
     if "frame_id" not in table.column_names:
         return table
-    return table.filter(pc.equal(table["frame_id"], frame_id))
+    if len(frame_ids) == 1:
+        return table.filter(pc.equal(table["frame_id"], frame_ids[0]))
+    return table.filter(pc.is_in(table["frame_id"], value_set=pa.array(frame_ids, pa.string())))
 
 
 _ADAPTERS: dict[str, object] = {}
@@ -72,15 +82,17 @@ def _cached_adapter(dataset_cfg, run_token: str):
     return _ADAPTERS[key]
 
 
-def _frame_source(task: ShardTask, cfg, stage_cfg):
-    """Callable frame_id -> Frame: the adapter for ingest, the ingest shard rows otherwise."""
-    if task.stage == "ingest":
+def _frame_source(task: ShardTask, cfg, stage: Stage, source: str):
+    """Callable frame_id -> Frame: the dataset adapter for the source stage, the source stage's
+    rows (the frame index) otherwise."""
+    if stage.kind == "source":
         return _cached_adapter(cfg.dataset, task.run_token).load
     from labelfactory.data.rows import frame_from_row
     from labelfactory.schemas import FRAMES
 
-    frames_tbl = read_shard(task.upstream_files["ingest"], FRAMES, stage="ingest")
-    by_id = {r["frame_id"]: r for r in frames_tbl.to_pylist()}
+    by_id = {}
+    for path in task.upstream_files[source]:
+        by_id.update({r["frame_id"]: r for r in read_shard(path, FRAMES, stage=source).to_pylist()})
 
     def load(frame_id: str):
         return frame_from_row(by_id[frame_id])
@@ -88,65 +100,87 @@ def _frame_source(task: ShardTask, cfg, stage_cfg):
     return load
 
 
-def execute_map_shard(task: ShardTask) -> dict:
-    """Run one shard: per-frame ``run_frame``, concatenate, write atomically, write the record."""
+def _failure(exc: Exception) -> tuple[str, str | None]:
+    """(message, fix) of an exception raised by stage code."""
+    if isinstance(exc, LabelFactoryError):
+        return error_text(exc), exc.fix
+    return f"{exc!r}\n{traceback.format_exc(limit=6)}", None
+
+
+def _run_frames(stage: Stage, task: ShardTask, load_frame, make_ctx, failed: list[dict]) -> list[pa.Table]:
+    """Source and map stages: ``run_frame`` per frame; with ``on_error=skip`` a failing frame is
+    recorded in ``failed`` and the rest go on."""
+    tables: list[pa.Table] = []
+    for frame_id in task.frames:
+        try:
+            out = stage.run_frame(FrameContext(frame_id=frame_id, frame=load_frame(frame_id), **make_ctx([frame_id])))
+            if out is None:
+                raise StageError(f"stage {stage.name} returned no table", where=f"frame {frame_id}")
+            tables.append(out)
+        except Exception as exc:  # noqa: BLE001 - recorded or re-raised with context
+            _fail(stage, task, exc, frame_id, failed)
+    return tables
+
+
+def _run_scene(stage: Stage, task: ShardTask, load_frame, make_ctx, failed: list[dict]) -> list[pa.Table]:
+    """Scene stages: one ``run_scene`` over all frames of the scene; a failure fails them all."""
+    if not task.frames:
+        return []
+    try:
+        frames = [load_frame(f) for f in task.frames]
+        out = stage.run_scene(SceneContext(scene_id=frames[0].scene_id or frames[0].frame_id, frames=frames,
+                                           **make_ctx(task.frames)))
+        if out is None:
+            raise StageError(f"stage {stage.name} returned no table", where=f"scene {task.shard}")
+        return [out]
+    except Exception as exc:  # noqa: BLE001 - recorded or re-raised with context
+        _fail(stage, task, exc, task.frames[0], failed, every=task.frames)
+        return []
+
+
+def _fail(stage: Stage, task: ShardTask, exc: Exception, frame_id: str, failed: list[dict],
+          every: list[str] | None = None) -> None:
+    message, fix = _failure(exc)
+    if task.on_error == "skip":
+        for f in every or [frame_id]:
+            failed.append({"frame_id": f, "error": type(exc).__name__, "message": message + (f" (fix: {fix})" if fix else "")})
+        return
+    raise FrameFailed(
+        f"stage {stage.name} failed on frame {frame_id}: {message}",
+        where=f"{task.stage}/{task.shard}",
+        fix=fix or "fix the input named above, or rerun with --on-error skip to record it and continue",
+        frame_id=frame_id,
+        error=type(exc).__name__,
+    ) from None
+
+
+RUNNERS = {"source": _run_frames, "map": _run_frames, "scene": _run_scene}
+
+
+def execute_shard(task: ShardTask) -> dict:
+    """Run one task of a sharded stage, write its shard and record atomically; returns the record."""
     from labelfactory.config import config_from_dict
-    from labelfactory.runtime.stage import FrameContext
     from labelfactory.stages import all_stages
 
     t0 = time.time()
     cfg = config_from_dict(task.config)
-    stage = all_stages()[task.stage]
+    stages = all_stages()
+    stage = stages[task.stage]
+    source = next(n for n, s in stages.items() if s.kind == "source")
     stage_cfg = getattr(cfg, stage.name)
     artifacts = {k: Path(v) for k, v in task.artifacts.items()}
-    upstream = {
-        name: read_shard(path, all_stages()[name].schema, stage=name)
-        for name, path in task.upstream_files.items()
-        if name in stage.inputs
-    }
-    load_frame = _frame_source(task, cfg, stage_cfg)
+    upstream = {name: pa.concat_tables([read_shard(p, stages[name].schema, stage=name) for p in paths])
+                for name, paths in task.upstream_files.items() if name in stage.inputs}
+    load_frame = _frame_source(task, cfg, stage, source)
     state = stage.setup(stage_cfg, cfg, artifacts) if stage.setup else None
 
-    tables: list[pa.Table] = []
-    failed: list[dict] = list(task.excluded)
-    for frame_id in task.frames:
-        try:
-            frame = load_frame(frame_id)
-            ctx = FrameContext(
-                frame_id=frame_id,
-                frame=frame,
-                cfg=stage_cfg,
-                config=cfg,
-                inputs={name: _rows_of(t, frame_id) for name, t in upstream.items()},
-                artifacts=artifacts,
-                state=state,
-            )
-            out = stage.run_frame(ctx)
-            if out is None:
-                raise StageError(f"stage {stage.name} returned no table", where=f"frame {frame_id}")
-            tables.append(out)
-        except Exception as exc:  # noqa: BLE001 - recorded or re-raised with context below
-            if isinstance(exc, LabelFactoryError):
-                message = f"{exc.where}: {exc.message}" if exc.where else exc.message
-                fix = exc.fix
-            else:
-                message = f"{exc!r}\n{traceback.format_exc(limit=6)}"
-                fix = None
-            if task.on_error == "skip":
-                failed.append({"frame_id": frame_id, "error": type(exc).__name__,
-                               "message": message + (f" (fix: {fix})" if fix else "")})
-                continue
-            raise FrameFailed(
-                f"stage {stage.name} failed on frame {frame_id}: {message}",
-                where=f"{task.stage}/{task.shard}",
-                fix=fix or "fix the input named above, or rerun with --on-error skip to record it and continue",
-                frame_id=frame_id,
-                error=type(exc).__name__,
-            ) from None
+    def make_ctx(frame_ids: list[str]) -> dict:
+        return {"cfg": stage_cfg, "config": cfg, "artifacts": artifacts, "state": state,
+                "inputs": {name: _rows_of(t, frame_ids) for name, t in upstream.items()}}
 
+    failed: list[dict] = list(task.excluded)
+    tables = RUNNERS[stage.kind](stage, task, load_frame, make_ctx, failed)
     table = pa.concat_tables([t.cast(stage.schema) if t.schema != stage.schema else t for t in tables]) if tables else stage.schema.empty_table()
-    stage_dir = Path(task.run_dir) / stage.name
-    fname = shard_filename(task.shard)
     meta = {
         STAGE_META: stage.name,
         "labelfactory.stage_version": stage.version,
@@ -155,17 +189,7 @@ def execute_map_shard(task: ShardTask) -> dict:
     }
     if stage.shard_metadata is not None:
         meta.update({f"labelfactory.{k}": str(v) for k, v in stage.shard_metadata(stage_cfg).items()})
-    rows, sha = write_shard(table, stage_dir / fname, stage.schema, meta)
-    record = ShardRecord(
-        stage=stage.name,
-        shard=task.shard,
-        key=ShardKey(**task.key),
-        frames=list(task.frames),
-        rows=rows,
-        file=fname,
-        sha256=sha,
-        failed=failed,
-        seconds=time.time() - t0,
-    )
-    write_record(stage_dir, record)
+    record = ShardRecord(stage=stage.name, shard=task.shard, key=ShardKey(**task.key), frames=list(task.frames),
+                         rows=0, file="", sha256="", failed=failed, seconds=time.time() - t0)
+    RunStore(task.run_dir).write_shard(stage.name, task.shard, table, stage.schema, meta, record)
     return asdict(record)

@@ -4,10 +4,22 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
+
+
+#: Names of the temp files and folders the store writes (``.<name>.tmp-<8 hex>``, and
+#: ``.<name>.old-<8 hex>`` for a replaced artifact): the only names clean-up ever removes.
+TEMP_PATTERN = re.compile(r"\..+\.(tmp|old)-[0-9a-f]{8}")
+
+
+def temp_name(final: str | Path) -> Path:
+    """A fresh temp path next to ``final`` (hidden from Parquet readers: it starts with ``.``)."""
+    final = Path(final)
+    return final.with_name(f".{final.name}.tmp-{uuid.uuid4().hex[:8]}")
 
 
 def _fsync_dir(path: Path) -> None:
@@ -30,7 +42,7 @@ def atomic_path(final: str | Path) -> Iterator[Path]:
     """
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f".{final.name}.tmp-{uuid.uuid4().hex[:8]}")
+    tmp = temp_name(final)
     try:
         yield tmp
         with open(tmp, "rb+") as fh:

@@ -2,8 +2,8 @@
 
 Loaded into ``dask worker`` processes with ``--preload <this file>`` (dask then calls
 :func:`dask_setup`), or into the test process with :func:`installed`. :func:`install` wraps the
-``run_frame`` of every registered map stage (and ``fit`` of every fit stage, logged as frame
-``"<fit>"``); before each frame the wrapper reads the plan at
+``run_frame`` of every registered source/map stage, ``run_scene`` of every scene stage (once per
+frame of the scene) and ``fit`` of every fit stage (logged as frame ``"<fit>"``); before each frame the wrapper reads the plan at
 ``$LF_FAULT_PLAN`` (missing file or env var: no fault, the stage runs unchanged)::
 
     {"stage": "gbs", "frame": "<frame id>" | null, "action": "raise" | "data-error" | "hang" | "slow",
@@ -134,6 +134,17 @@ def _wrap(stage):
             return original_fit(ctx)
 
         return dataclasses.replace(stage, fit=fit)
+    if stage.kind == "scene":
+        original_scene = stage.run_scene
+
+        def run_scene(ctx):
+            plan = read_plan()
+            if plan is not None:
+                for fr in ctx.frames:
+                    _apply(plan, stage.name, fr.frame_id)
+            return original_scene(ctx)
+
+        return dataclasses.replace(stage, run_scene=run_scene)
     original = stage.run_frame
 
     def run_frame(ctx):
@@ -146,25 +157,31 @@ def _wrap(stage):
 
 
 def install() -> list[tuple[object, object]]:
-    """Wrap ``run_frame`` of every registered map stage and ``fit`` of every fit stage (idempotent);
-    returns (module, original STAGE)."""
-    from labelfactory.stages import STAGE_MODULES
+    """Wrap ``run_frame`` of every registered source/map stage, ``run_scene`` of every scene stage
+    and ``fit`` of every fit stage (idempotent); returns (module, original STAGE, original STAGES)."""
+    from labelfactory.stages import stage_modules
 
     replaced = []
-    for name in STAGE_MODULES:
-        module = importlib.import_module(f"labelfactory.stages.{name}")
-        stage = module.STAGE
+    for name in stage_modules():
+        module = importlib.import_module(name)
         if getattr(module, _WRAPPED, None) is not None:
             continue
-        setattr(module, _WRAPPED, stage)
-        module.STAGE = _wrap(stage)
-        replaced.append((module, stage))
+        stage, stages = getattr(module, "STAGE", None), getattr(module, "STAGES", None)
+        setattr(module, _WRAPPED, (stage, stages))
+        if stage is not None:
+            module.STAGE = _wrap(stage)
+        if stages is not None:
+            module.STAGES = tuple(_wrap(st) for st in stages)
+        replaced.append((module, stage, stages))
     return replaced
 
 
-def uninstall(replaced: list[tuple[object, object]]) -> None:
-    for module, stage in replaced:
-        module.STAGE = stage
+def uninstall(replaced: list[tuple[object, object, object]]) -> None:
+    for module, stage, stages in replaced:
+        if stage is not None:
+            module.STAGE = stage
+        if stages is not None:
+            module.STAGES = stages
         delattr(module, _WRAPPED)
 
 

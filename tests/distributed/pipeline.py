@@ -17,7 +17,8 @@ from labelfactory.store.shards import read_stage
 from tests.tables import tables_equal
 
 STAGES = all_stages()
-MAP_STAGES: tuple[str, ...] = tuple(n for n, s in STAGES.items() if s.kind == "map")
+#: Stages that write frame shards (source, map and scene kinds), in DAG order; [0] is the source.
+MAP_STAGES: tuple[str, ...] = tuple(n for n, s in STAGES.items() if s.sharded)
 FIT_STAGES: tuple[str, ...] = tuple(n for n, s in STAGES.items() if s.kind == "fit")
 #: The stage the fault tests interrupt and run up to: gbs once registered (the slowest cheap stage).
 SLOW_STAGE: str = "gbs" if "gbs" in STAGES else MAP_STAGES[-1]
@@ -38,16 +39,14 @@ FAST_TRAINING: tuple[str, ...] = _fast_training()
 
 def closure(name: str) -> tuple[str, ...]:
     """``name`` and every stage it needs, in DAG order (ingest included)."""
-    need = {name}
-    for n in reversed(list(STAGES)):
-        if n in need:
-            need |= set(STAGES[n].inputs) | ({"ingest"} if STAGES[n].kind == "map" else set())
-    return tuple(n for n in STAGES if n in need)
+    from labelfactory.runtime.dag import Dag
+
+    return tuple(Dag(STAGES.values()).upstream(name))
 
 
 def map_stages_of(until: str | None) -> tuple[str, ...]:
     """Map stages a run ``--until until`` (None: the whole DAG) computes."""
-    return MAP_STAGES if until is None else tuple(n for n in closure(until) if STAGES[n].kind == "map")
+    return MAP_STAGES if until is None else tuple(n for n in closure(until) if STAGES[n].sharded)
 
 
 def dataset_settings(root: Path) -> dict:

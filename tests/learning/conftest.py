@@ -64,12 +64,11 @@ def run_through(cfg, last: str) -> None:
 
 
 def link_run(src: Path, dst: Path, stages: list[str]) -> None:
-    """Hard-linked copy of some stage directories of a run (``cp -al``)."""
-    import os
+    """A new run at ``dst`` sharing some stages of the run at ``src`` (hard links, no copies)."""
+    from labelfactory.store.run import RunStore
 
-    dst.mkdir(parents=True, exist_ok=True)
     for name in stages:
-        shutil.copytree(src / name, dst / name, copy_function=os.link)
+        RunStore(dst).share_stage(RunStore(src), name)
 
 
 def fit_context(cfg, run_dir: Path, stage: str, out_dir: Path, work_dir: Path,

@@ -15,7 +15,7 @@ from labelfactory.stages import all_stages
 from labelfactory.store.shards import read_stage
 from tests.tables import tables_equal
 
-MAP_STAGES_FOR_TESTS = [n for n, s in all_stages().items() if s.kind == "map"]
+MAP_STAGES_FOR_TESTS = [n for n, s in all_stages().items() if s.sharded]
 
 
 def _rows(run_dir, stage) -> pa.Table:
