@@ -3,8 +3,7 @@
 Frames come from a small synthetic dataset (written to a temp folder: 6 cameras at 400 x 225,
 a 32-beam sweep, ~20 boxes per frame), so image decoding and point loading are included, as in
 the stages. Rows: the ``tiny`` test models, the 2-core budget models the stages use by default
-(:data:`stages.teacher.BUDGET_MODEL`, :data:`stages.student.BUDGET_MODEL`) and the models'
-``default`` sizes. ``step``: one AdamW step on a batch of ``--batch`` frames (median over
+(the model configs' defaults, ``TeacherConfig()`` / ``StudentConfig()``) and the ``large()`` presets. ``step``: one AdamW step on a batch of ``--batch`` frames (median over
 ``--repeat`` steps after one warm-up step); ``infer``: one frame's forward pass + decoding.
 Times depend on the machine and its load; compare rows of one run only.
 
@@ -26,8 +25,6 @@ from labelfactory.data.synthetic import generate
 from labelfactory.models import (
     InputSpec, StudentConfig, TeacherConfig, build_model, collate, detect, make_local_queries, make_sample, predict,
 )
-from labelfactory.stages.student import BUDGET_MODEL as STUDENT_BUDGET
-from labelfactory.stages.teacher import BUDGET_MODEL as TEACHER_BUDGET
 
 
 def teacher_batch(cfg: TeacherConfig, frames):
@@ -76,11 +73,11 @@ def main() -> None:
         frames = [adapter.load(f) for f in adapter.list_frames()]
         rows = [
             ("teacher", "tiny", TeacherConfig.tiny(lidar=True), teacher_batch),
-            ("teacher", "budget (stage default)", TEACHER_BUDGET, teacher_batch),
-            ("teacher", "default", TeacherConfig(), teacher_batch),
+            ("teacher", "budget (stage default)", TeacherConfig(), teacher_batch),
+            ("teacher", "large", TeacherConfig.large(), teacher_batch),
             ("student", "tiny", StudentConfig.tiny(), student_batch),
-            ("student", "budget (stage default)", STUDENT_BUDGET, student_batch),
-            ("student", "default", StudentConfig(), student_batch),
+            ("student", "budget (stage default)", StudentConfig(), student_batch),
+            ("student", "large", StudentConfig.large(), student_batch),
         ]
         print(f"| model | size | BEV | params (M) | train step, {args.batch} frames (s) | inference, 1 frame (s) |")
         print("|---|---|---|---:|---:|---:|")

@@ -23,45 +23,18 @@ from pathlib import Path
 from typing import Any, Literal
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationError, create_model, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationError, create_model
 
 from labelfactory.classes import Split, get_split
 from labelfactory.errors import ConfigError
 
 
-def _overlay_sub_models(model_type: type[BaseModel], defaults: dict[str, Any], value: dict) -> dict:
-    """``value`` with each partial table of a sub-model field laid over that field's default in
-    ``defaults`` (recursively); other keys as given."""
-    out = dict(value)
-    for key, v in value.items():
-        field, cur = model_type.model_fields.get(key), defaults.get(key)
-        if field is not None and isinstance(cur, BaseModel) and isinstance(v, dict) and field.annotation is type(cur):
-            out[key] = overlay_defaults(cur, v)
-    return out
-
-
-def overlay_defaults(default: BaseModel, value: dict) -> dict:
-    """``value`` (a partial dict) laid over the fields of ``default``, recursing into sub-models:
-    ``{"hpd": {"enabled": False}}`` over a student model changes that one flag and keeps every
-    other field of ``default`` (not of the model class)."""
-    fields = {name: getattr(default, name) for name in type(default).model_fields}
-    return fields | _overlay_sub_models(type(default), fields, value)
-
-
 class Section(BaseModel):
-    """Base of every config section: unknown keys are errors. A sub-model field given as a partial
-    table (``[teacher.model]`` with one key, or ``--set teacher.model.lidar=false``) overrides only
-    those keys of the field's *default* (e.g. the teacher's 2-core budget model), not of the model
-    class's own defaults."""
+    """Base of every config section: unknown keys are errors. A sub-model field's default is its
+    class's defaults, so a partial table (``[teacher.model]`` with one key, or ``--set
+    teacher.model.lidar=false``) overrides only those keys of it."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
-
-    @model_validator(mode="before")
-    @classmethod
-    def _overlay_sub_model_defaults(cls, data: Any) -> Any:
-        if not isinstance(data, dict):
-            return data
-        return _overlay_sub_models(cls, {name: f.default for name, f in cls.model_fields.items()}, data)
 
 
 class RunSection(Section):

@@ -37,13 +37,18 @@ from labelfactory.models.schedule import FrameBatches, training_schedule
 from labelfactory.runtime.stage import FitContext, Stage
 from labelfactory.schemas.codecs import read_boxes
 
-#: The 2-core budget model: 128 x 128 BEV of 0.8 m over +-51.2 m, widths 16-32.
-BUDGET_MODEL = StudentConfig(pillar_channels=16, backbone_channels=32, head_channels=32)
+
+class StudentTrainConfig(TrainConfig):
+    """The student's training loop: at most 500 steps, 30 warm-up steps, a checkpoint every 100."""
+
+    steps: int = 500
+    warmup_steps: int = 30
+    checkpoint_every: int = 100
 
 
 class StudentStageConfig(Section):
-    model: StudentConfig = BUDGET_MODEL
-    train: TrainConfig = TrainConfig(steps=500, lr=2e-3, warmup_steps=30, checkpoint_every=100)
+    model: StudentConfig = StudentConfig()
+    train: StudentTrainConfig = StudentTrainConfig()
     labels: Literal["seen_gt", "gbs", "pool"] = "pool"
     pseudo_min_score: float = Field(default=0.2, ge=0.0, le=1.0)
     max_seen_overlap: float = Field(default=0.1, ge=0.0, le=1.0)

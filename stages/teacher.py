@@ -42,7 +42,6 @@ from labelfactory.models import (
     InputSpec, LocalQueries, TeacherConfig, TrainConfig, build_model, collate, make_local_queries, make_sample, train,
 )
 from labelfactory.models.checkpoint import save_artifact
-from labelfactory.models.grid import BEVGrid
 from labelfactory.models.history import HistoryLog, history_summary
 from labelfactory.models.schedule import FrameBatches, training_schedule
 from labelfactory.models.teacher_decode import out_of_fold
@@ -50,12 +49,12 @@ from labelfactory.models.transfer import OutOfFold, TransferCalibration, calibra
 from labelfactory.runtime.stage import FitContext, Stage
 from labelfactory.schemas.codecs import read_boxes
 
-#: The 2-core budget model: 64 x 64 BEV of 1.6 m over +-51.2 m, 192 x 96 images, camera BEV +
-#: LiDAR occupancy (the factory has the LiDAR; box corrections need its geometry).
-BUDGET_MODEL = TeacherConfig(
-    grid=BEVGrid(cell=1.6), image_width=192, image_height=96, image_encoder_width=24, image_features=48,
-    bev_channels=48, decoder_ffn=96, memory_pool=1, lidar=True,
-)
+
+class TeacherTrainConfig(TrainConfig):
+    """The teacher's training loop: at most 800 steps, a checkpoint every 100."""
+
+    steps: int = 800
+    checkpoint_every: int = 100
 
 
 class LocalJitter(Section):
@@ -89,8 +88,8 @@ class TeacherStageConfig(Section):
     ``max_seen_overlap``: pseudo labels with a larger BEV IoU with seen GT are dropped.
     ``min_gt_points``: seen GT needs this many LiDAR points to be a global target."""
 
-    model: TeacherConfig = BUDGET_MODEL
-    train: TrainConfig = TrainConfig(steps=800, lr=2e-3, warmup_steps=50, checkpoint_every=100)
+    model: TeacherConfig = TeacherConfig()
+    train: TeacherTrainConfig = TeacherTrainConfig()
     frames_per_batch: int = Field(default=2, ge=1)
     epochs: float = Field(default=5.0, ge=0.0)
     pseudo_min_score: float = Field(default=0.2, ge=0.0, le=1.0)

@@ -1,10 +1,13 @@
 """Typed configurations of the teacher, the student and the training loop.
 
 All are pydantic models with ``extra="forbid"`` so stage sections can embed them directly (a mistyped
-key fails naming ``section.key``). ``default()`` is the 2-CPU-core configuration (128 x 128 BEV of
-0.8 m, 224 x 128 images, widths 32-64); ``tiny()`` the test configuration (32 x 32 BEV, 64 x 32 images,
-width 8) that trains in seconds. Every model predicts all :data:`labelfactory.classes.CLASSES`;
-``unseen_classes`` only selects which class channels get the unseen classification weight.
+key fails naming ``section.key``). Each has one set of defaults, the class's own: for the models the
+2-CPU-core budget the stages train (teacher: 64 x 64 BEV of 1.6 m, 192 x 96 images, widths 24-48,
+camera BEV + LiDAR occupancy; student: 128 x 128 BEV of 0.8 m, widths 16-32). Named presets:
+``large()`` (teacher: 128 x 128 BEV of 0.8 m, 224 x 128 images, widths 32-64, camera only; student:
+widths 32-64) and ``tiny()``, the test configuration (32 x 32 BEV, 64 x 32 images, width 8) that
+trains in seconds. Every model predicts all :data:`labelfactory.classes.CLASSES`; ``unseen_classes``
+only selects which class channels get the unseen classification weight.
 """
 
 from __future__ import annotations
@@ -36,17 +39,20 @@ def class_weight_vector(unseen_classes: tuple[str, ...], unseen_weight: float) -
 
 
 class TeacherConfig(_Model):
-    """BEVOpen3D teacher: camera BEV (optionally + LiDAR occupancy), global and local streams."""
+    """BEVOpen3D teacher: camera BEV (optionally + LiDAR occupancy), global and local streams.
 
-    grid: BEVGrid = BEVGrid()
-    image_width: int = 224
-    image_height: int = 128
-    image_encoder_width: int = 32  # width of the image CNN's first stage
-    image_features: int = 64  # channels lifted to BEV per height
+    Defaults: the 2-core budget model (64 x 64 BEV of 1.6 m over ±51.2 m, 192 x 96 images, camera
+    BEV + LiDAR occupancy: the factory has the LiDAR, and box corrections need its geometry)."""
+
+    grid: BEVGrid = BEVGrid(cell=1.6)
+    image_width: int = 192
+    image_height: int = 96
+    image_encoder_width: int = 24  # width of the image CNN's first stage
+    image_features: int = 48  # channels lifted to BEV per height
     lift_heights: int = 8
-    bev_channels: int = 64  # BEV_t channels = decoder width (multiple of 4)
+    bev_channels: int = 48  # BEV_t channels = decoder width (multiple of 4)
     bev_levels: int = 2
-    lidar: bool = False
+    lidar: bool = True
     lidar_z_bins: int = 8
     max_points: int = 60_000
     # Global stream.
@@ -55,8 +61,8 @@ class TeacherConfig(_Model):
     decoder_kind: Literal["transformer", "mlp"] = "transformer"
     decoder_layers: int = 2
     decoder_heads: int = 4
-    decoder_ffn: int = 128
-    memory_pool: int = 2  # BEV_t is average-pooled by this factor before cross-attention
+    decoder_ffn: int = 96
+    memory_pool: int = 1  # BEV_t is average-pooled by this factor before cross-attention
     gaussian_overlap: float = 0.1
     min_radius: int = 2
     match_cls: float = 0.15
@@ -114,10 +120,18 @@ class TeacherConfig(_Model):
         return self
 
     @classmethod
+    def large(cls, **overrides) -> "TeacherConfig":
+        """128 x 128 BEV of 0.8 m, 224 x 128 images, widths 32-64, camera BEV only."""
+        base = dict(grid=BEVGrid(), image_width=224, image_height=128, image_encoder_width=32, image_features=64,
+                    bev_channels=64, decoder_ffn=128, memory_pool=2, lidar=False)
+        return cls(**{**base, **overrides})
+
+    @classmethod
     def tiny(cls, **overrides) -> "TeacherConfig":
+        """The test configuration: 32 x 32 BEV of 0.8 m, 64 x 32 images, widths 8-16, camera BEV only."""
         base = dict(
             grid=BEVGrid.tiny(), image_width=64, image_height=32, image_encoder_width=8, image_features=8,
-            lift_heights=4, bev_channels=16, bev_levels=1, lidar_z_bins=4, max_points=4000, num_queries=16,
+            lift_heights=4, bev_channels=16, bev_levels=1, lidar=False, lidar_z_bins=4, max_points=4000, num_queries=16,
             decoder_layers=1, decoder_heads=2, decoder_ffn=32, memory_pool=2, local_points=16,
         )
         return cls(**{**base, **overrides})
@@ -155,15 +169,16 @@ class HPDConfig(_Model):
 
 
 class StudentConfig(_Model):
-    """LiDAR-only CenterPoint-style student."""
+    """LiDAR-only CenterPoint-style student. Defaults: the 2-core budget model (128 x 128 BEV of
+    0.8 m over ±51.2 m, widths 16-32)."""
 
     grid: BEVGrid = BEVGrid()
     max_points: int = 60_000
-    pillar_channels: int = 32
-    backbone_channels: int = 64
+    pillar_channels: int = 16
+    backbone_channels: int = 32
     backbone_levels: int = 2
     backbone_blocks: int = 1
-    head_channels: int = 64
+    head_channels: int = 32
     with_velocity: bool = False
     gaussian_overlap: float = 0.1
     min_radius: int = 2
@@ -193,7 +208,13 @@ class StudentConfig(_Model):
         return self
 
     @classmethod
+    def large(cls, **overrides) -> "StudentConfig":
+        """Widths 32-64 on the default grid."""
+        return cls(**{**dict(pillar_channels=32, backbone_channels=64, head_channels=64), **overrides})
+
+    @classmethod
     def tiny(cls, **overrides) -> "StudentConfig":
+        """The test configuration: 32 x 32 BEV of 0.8 m, widths 8-16, HPD from the first step when enabled."""
         base = dict(
             grid=BEVGrid.tiny(), max_points=4000, pillar_channels=8, backbone_channels=16, backbone_levels=1,
             head_channels=16, pre_max=64, max_detections=32,

@@ -67,17 +67,23 @@ def test_stage_hash_depends_on_own_section_and_uses_only():
 
 
 def test_partial_sub_model_overrides_only_its_keys(tmp_path):
-    """``[teacher.model]`` / ``--set teacher.model.x`` change that key of the stage's budget model;
-    the rest stays the stage default, not the model class's defaults (which are a larger model)."""
+    """``[teacher.model]`` / ``--set teacher.model.x`` change that key of the stage's model; the
+    rest stays the default, which is the model class's own (one default per config)."""
+    from labelfactory.models import StudentConfig, TeacherConfig, TrainConfig
+
     base = load_config(None)
+    assert base.teacher.model == TeacherConfig() and base.student.model == StudentConfig()
+    assert type(base.teacher.train)() == base.teacher.train and isinstance(base.teacher.train, TrainConfig)
     path = tmp_path / "c.toml"
     path.write_text("[teacher.model]\nlidar = false\n\n[teacher.model.grid]\ncell = 0.8\n")
-    cfg = load_config(path, ["student.model.hpd.enabled=false"])
+    cfg = load_config(path, ["student.model.hpd.enabled=false", "teacher.train.steps=7"])
     assert cfg.teacher.model.lidar is False and cfg.teacher.model.grid.cell == 0.8
     expect = base.teacher.model.model_dump() | {"lidar": False, "grid": base.teacher.model.grid.model_dump() | {"cell": 0.8}}
     assert cfg.teacher.model.model_dump() == expect
     assert cfg.student.model.model_dump() == base.student.model.model_dump() | {
         "hpd": base.student.model.hpd.model_dump() | {"enabled": False}}
-    assert base.teacher.model.image_width != type(base.teacher.model)().image_width  # the check can fail
+    assert cfg.teacher.train.model_dump() == base.teacher.train.model_dump() | {"steps": 7}
+    assert base.teacher.model.lidar is True and base.teacher.model.grid.cell != 0.8  # the checks can fail
+    assert base.teacher.train.checkpoint_every != TrainConfig().checkpoint_every
     with pytest.raises(ConfigError, match="teacher.model.lidr: unknown key"):
         load_config(None, ["teacher.model.lidr=true"])
