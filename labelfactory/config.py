@@ -154,6 +154,11 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             data = tomllib.loads(path.read_text())
         except FileNotFoundError:
             raise ConfigError("config file not found", where=path, fix="pass an existing --config file") from None
+        except IsADirectoryError:
+            raise ConfigError("the config path is a directory", where=path, fix="pass a TOML file to --config") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"config file is not UTF-8 text (byte {exc.start}: {exc.object[exc.start:exc.start + 1]!r})",
+                              where=path, fix="save the file as UTF-8 (TOML files are UTF-8)") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"not valid TOML: {exc}", where=path) from None
     data = apply_overrides(data, overrides or [])

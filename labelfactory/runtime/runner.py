@@ -101,7 +101,11 @@ class Runner:
                 result = self._run_stage(self.stages[name], plans[name])
                 results.append(result)
                 plans[name] = self.planner.plan_stage(name, plans)
-                self.store.write_failures(list(self.dag.order))
+                try:
+                    self.store.write_failures(list(self.dag.order))
+                except OSError:
+                    if not result.failed_shards:
+                        raise
                 if result.failed_shards:
                     first = result.failed_shards[0]
                     raise StageError(f"stage {name}: {len(result.failed_shards)} shard(s) failed; first: {first['message']}",
@@ -164,7 +168,10 @@ class Runner:
                                "error": getattr(out, "error", "") or type(out).__name__,
                                "message": error_text(out), "fix": getattr(out, "fix", None) or ""}
                     result.failed_shards.append(failure)
-                    self.store.write_shard_failure(stage.name, task.shard, failure)
+                    try:
+                        self.store.write_shard_failure(stage.name, task.shard, failure)
+                    except OSError as exc:  # e.g. the disk that failed the task is still full
+                        failure["message"] += f" (and its failure note could not be written: {exc.strerror})"
                     bar.advance(failed=True)
                     if self.config.run.on_error == "fail" and not executor.concurrent:
                         break

@@ -8,6 +8,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from labelfactory.errors import SchemaError
+from labelfactory.store.manifest import read_records
 from labelfactory.store.shards import footer_rows
 
 
@@ -37,10 +38,35 @@ def _describe_file(path: Path, rows: int) -> str:
     return "\n".join(out)
 
 
+def _describe_artifact(path: Path) -> str:
+    """A fit stage's directory: its artifact's files and ``model.json``."""
+    art = path / "artifact"
+    out = [f"fit stage directory: {path}", f"artifact: {art}"]
+    out += [f"  {f.relative_to(art)}  {f.stat().st_size} bytes" for f in sorted(art.rglob("*")) if f.is_file()]
+    info = art / "model.json"
+    if info.is_file():
+        out += ["model.json:", *("  " + line for line in json.dumps(json.loads(info.read_text()), indent=1).splitlines()[:80])]
+    return "\n".join(out)
+
+
+def _config_hash_lines(path: Path) -> list[str]:
+    """One line per (stage version, config hash) the shard records carry, with its shard count."""
+    counts: dict[tuple[str, str], int] = {}
+    for rec in read_records(path).values():
+        key = (rec.key.stage_version, rec.key.config_hash)
+        counts[key] = counts.get(key, 0) + 1
+    lines = [f"stage version {v}  config hash {h[:16]}: {n} shard(s)" for (v, h), n in sorted(counts.items())]
+    if len(counts) > 1:
+        lines.append(f"WARNING: shards of {len(counts)} different configs/versions (an interrupted run of another config?)")
+    return lines
+
+
 def describe(path: str | Path, rows: int = 5) -> str:
     path = Path(path)
     if path.is_dir():
         files = sorted(path.glob("part-*.parquet"))
+        if not files and (path / "artifact").is_dir():
+            return _describe_artifact(path)
         if not files:
             raise SchemaError("no Parquet shards in this directory", where=path, fix="point at a stage directory such as runs/demo/gbs")
         total = sum(footer_rows(f) for f in files)
@@ -48,7 +74,8 @@ def describe(path: str | Path, rows: int = 5) -> str:
         summary = path / "_manifest.json"
         if summary.exists():
             s = json.loads(summary.read_text())
-            head.append(f"stage: {s.get('stage')}  version: {s.get('stage_version')}  config hash: {s.get('config_hash', '')[:16]}")
+            head.append(f"stage: {s.get('stage')}  version: {s.get('stage_version')}")
+        head += _config_hash_lines(path)
         return "\n".join(head) + "\n\n" + _describe_file(files[0], rows)
     if not path.exists():
         raise SchemaError("no such file", where=path, fix="check the path")

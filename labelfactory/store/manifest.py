@@ -66,7 +66,7 @@ def read_record(stage_dir: Path, shard: str) -> ShardRecord | None:
     path = record_path(stage_dir, shard)
     try:
         return ShardRecord.from_json(path.read_text())
-    except (FileNotFoundError, ValueError, TypeError, KeyError):
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
         return None
 
 

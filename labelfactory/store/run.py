@@ -28,6 +28,7 @@ temp names ``.<name>.tmp-<8 hex>`` (see :mod:`labelfactory.store.atomic`).
 from __future__ import annotations
 
 import datetime as dt
+import errno
 import fcntl
 import json
 import os
@@ -43,7 +44,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from labelfactory.errors import ConfigError, SchemaError, StageError
-from labelfactory.store.atomic import TEMP_PATTERN, atomic_path, file_sha256, write_bytes_atomic
+from labelfactory.store.atomic import TEMP_PATTERN, atomic_path, file_sha256, fsync_dir, temp_name, write_bytes_atomic
 from labelfactory.store.manifest import MANIFEST_DIR, ShardKey, ShardRecord, read_record, read_records, write_record, write_summary
 from labelfactory.store.shards import SHARD_PREFIX, SHARD_SUFFIX, footer_rows, read_shard, shard_filename, write_shard
 
@@ -83,6 +84,18 @@ def artifact_hash(path: Path) -> str:
 
     entries = [[str(f.relative_to(path)), file_sha256(f)] for f in sorted(p for p in Path(path).rglob("*") if p.is_file())]
     return canonical_hash(entries)
+
+
+@contextmanager
+def _storage_errors(where: Path) -> Iterator[None]:
+    """A full disk (or quota) while writing becomes a clear error naming the place and the fix."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise StageError("no space left on the device while writing", where=where,
+                             fix="free space there and rerun the same command: finished shards are kept") from None
+        raise
 
 
 def _remove(path: Path) -> None:
@@ -160,7 +173,8 @@ class RunStore:
             yield
 
     def write_config(self, text: str) -> None:
-        write_bytes_atomic(self.root / "config.toml", text.encode())
+        with _storage_errors(self.root / "config.toml"):
+            write_bytes_atomic(self.root / "config.toml", text.encode())
 
     def reports_dir(self, name: str) -> Path:
         return self.root / REPORTS / name
@@ -187,10 +201,23 @@ class RunStore:
 
     def write_shard(self, stage: str, shard: str, table: pa.Table, schema: pa.Schema, metadata: dict[str, str],
                     record: ShardRecord) -> ShardRecord:
-        """Write a shard and then its record (both atomically); ``record`` gets rows/file/sha256."""
-        rows, sha = write_shard(table, self.shard_path(stage, shard), schema, metadata)
-        record.rows, record.file, record.sha256 = rows, shard_filename(shard), sha
-        write_record(self.stage_dir(stage), record)
+        """Write a shard and its record; ``record`` gets rows/file/sha256.
+
+        Order: the shard under a hidden temp name, then its record, then the rename. So a file under a
+        reader-visible name always has a record (a crash before the rename leaves a record whose file
+        is missing or stale: the planner recomputes it), and a full disk leaves no file behind."""
+        final = self.shard_path(stage, shard)
+        tmp = temp_name(final)
+        try:
+            with _storage_errors(final):
+                final.parent.mkdir(parents=True, exist_ok=True)
+                rows, sha = write_shard(table, tmp, schema, metadata)
+                record.rows, record.file, record.sha256 = rows, shard_filename(shard), sha
+                write_record(self.stage_dir(stage), record)
+                os.replace(tmp, final)
+                fsync_dir(final.parent)
+        finally:
+            tmp.unlink(missing_ok=True)
         return record
 
     def write_record(self, stage: str, record: ShardRecord) -> None:
@@ -204,19 +231,35 @@ class RunStore:
         path = self.stage_dir(stage) / (rec.file if rec is not None else shard_filename(shard))
         return read_shard(path, schema, stage=stage)
 
+    def config_hashes(self, stage: str) -> dict[str, int]:
+        """Config hash -> number of recorded shards of ``stage`` written under it."""
+        out: dict[str, int] = {}
+        for r in self.records(stage).values():
+            out[r.key.config_hash] = out.get(r.key.config_hash, 0) + 1
+        return out
+
     def read_table(self, stage: str, columns: list[str] | None = None) -> pa.Table:
-        """Every current shard of ``stage`` as one table, in shard order; a clear error when the stage
-        has not run."""
+        """Every recorded shard of ``stage`` as one table, in shard order. Clear errors when the stage
+        has not run, and when its shards were written under more than one config or stage version
+        (a run of another config was interrupted over this one): a mix is never read as clean."""
         d = self.stage_dir(stage)
         recs = self.records(stage)
         files = [d / r.file for _, r in sorted(recs.items()) if (d / r.file).is_file()]
         if not files:
             raise StageError(f"stage {stage} has no output in this run", where=d,
                              fix=f"run it first: labelfactory run --until {stage}")
+        keys = {(r.key.stage_version, r.key.config_hash) for r in recs.values()}
+        if len(keys) > 1:
+            counts = ", ".join(f"{h[:12]}: {n}" for h, n in sorted(self.config_hashes(stage).items()))
+            raise StageError(f"stage {stage} holds shards of {len(keys)} different configs or versions "
+                             f"(config hash: shards = {counts})", where=d,
+                             fix=f"finish the run of the config you want to read: labelfactory run -c <config> --until {stage}")
         return pa.concat_tables([pq.read_table(f, columns=columns) for f in files], promote_options="default")
 
     def shard_is_fresh(self, stage: str, shard: str, key: ShardKey, frames: list[str]) -> tuple[bool, str]:
-        """Is the recorded shard reusable for ``key`` and ``frames``? Returns (fresh, reason)."""
+        """Is the recorded shard reusable for ``key`` and ``frames``? Returns (fresh, reason). Beyond
+        the key, the file must have the recorded sha256 and row count, and hold rows of the
+        recorded frames only (a shard swapped in with an edited record is caught)."""
         rec = self.record(stage, shard)
         if rec is None:
             return False, "missing"
@@ -236,7 +279,10 @@ class RunStore:
                 return False, "file changed on disk"
             if footer_rows(path) != rec.rows:
                 return False, "row count mismatch"
-        except (SchemaError, OSError):
+            if rec.rows and "frame_id" in pq.read_schema(path).names:
+                if not set(pq.read_table(path, columns=["frame_id"])["frame_id"].to_pylist()) <= set(rec.frames):
+                    return False, "rows of other frames"
+        except (SchemaError, OSError, pa.ArrowInvalid):
             return False, "file unreadable"
         return True, "fresh"
 
