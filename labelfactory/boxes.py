@@ -78,7 +78,8 @@ class Boxes:
         return int(self.boxes.shape[0])
 
     def __getitem__(self, index) -> "Boxes":
-        """Rows selected by a boolean mask (N,), an integer index array or a slice."""
+        """Rows selected by a boolean mask (N,), an integer index array or a slice (an int: that one
+        row, as a set of one)."""
         if isinstance(index, (int, np.integer)):
             index = [int(index)]
         return type(self)._build(self.boxes[index], {k: v[index] for k, v in self.fields.items()})

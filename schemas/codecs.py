@@ -8,8 +8,8 @@ non-box column of its schema to a named :class:`Boxes` field:
   ``GT_CODEC`` (``GT_ROWS``: the frames' nested ``gt`` lists flattened, one row per GT box with its
   ``frame_id``, as :func:`labelfactory.data.rows.gt_table` writes them).
 * Decoded dtypes: strings and lists -> (N,) object (a null stays ``None``); float columns ->
-  float64 (a null reads as NaN, the schemas' "unknown"); integer columns -> int64; ``vx, vy`` ->
-  ``velocity`` (N, 2) float64.
+  float64 (a null reads as NaN, the schemas' "unknown"); integer columns -> int64 (a null is an
+  error naming the column); ``vx, vy`` -> ``velocity`` (N, 2) float64.
 * Encoding casts to the schema's types (float32 box columns: float64 values that are not float32
   round to nearest). ``table -> Boxes -> table`` is the identity except that a null float comes
   back as NaN; ``Boxes -> table -> Boxes`` is the identity for float32-representable values.
@@ -45,10 +45,13 @@ def box_array(tbl: pa.Table, prefix: str = "") -> np.ndarray:
     return np.stack(cols, axis=1).reshape(-1, len(BOX_COLUMNS))
 
 
-def _decode(col: pa.ChunkedArray, typ: pa.DataType) -> np.ndarray:
+def _decode(col: pa.ChunkedArray, typ: pa.DataType, name: str, where: str) -> np.ndarray:
     if pa.types.is_floating(typ):
         return col.to_numpy(zero_copy_only=False).astype(np.float64)
     if pa.types.is_integer(typ):
+        if col.null_count:
+            raise SchemaError(f"integer column {name!r} has {col.null_count} nulls", where=where,
+                              fix=f"write a count for every row of {name!r}")
         return col.to_numpy(zero_copy_only=False).astype(np.int64)
     return object_array(col.to_pylist())
 
@@ -78,15 +81,16 @@ class BoxCodec:
         missing = [c for c in self.schema.names if c not in tbl.column_names]
         if missing:
             raise SchemaError(f"table misses {self.name} columns {missing} (has {tbl.column_names})", where=where,
-                              fix=f"pass rows of schemas.{self.name.upper()}")
+                              fix=f"pass {self.name} rows (columns {', '.join(self.schema.names)})")
 
     def decode(self, tbl: pa.Table, where: str = "", **constants) -> Boxes:
         """``tbl`` as :class:`Boxes`; ``constants`` add fields of one value per row (e.g. ``sources="gbs"``)."""
-        self.check(tbl, where or f"{self.name} table")
-        fields = {f: _decode(tbl.column(c), self.schema.field(c).type) for c, f in self.fields.items()}
+        where = where or f"{self.name} table"
+        self.check(tbl, where)
+        fields = {f: _decode(tbl.column(c), self.schema.field(c).type, c, where) for c, f in self.fields.items()}
         if self.has_velocity:
-            fields["velocity"] = np.stack([_decode(tbl.column(c), self.schema.field(c).type) for c in VELOCITY_COLUMNS],
-                                          axis=1).reshape(-1, 2)
+            fields["velocity"] = np.stack([_decode(tbl.column(c), self.schema.field(c).type, c, where)
+                                           for c in VELOCITY_COLUMNS], axis=1).reshape(-1, 2)
         fields.update({k: object_array([v] * tbl.num_rows) for k, v in constants.items()})
         return Boxes(box_array(tbl), **fields)
 

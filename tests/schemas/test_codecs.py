@@ -93,6 +93,10 @@ def test_encode_fills_constants_and_names_missing_fields():
 def test_decode_names_the_missing_columns():
     with pytest.raises(SchemaError, match="score_geo"):
         PROPOSALS_CODEC.decode(proposals().drop_columns(["score_geo"]), where="gbs shard")
+    nulls = gt_rows().set_column(GT_ROWS.get_field_index("num_points"), GT_ROWS.field("num_points"),
+                                 pa.array([None, 3], pa.int32()))
+    with pytest.raises(SchemaError, match="num_points"):
+        GT_CODEC.decode(nulls)
     with pytest.raises(SchemaError, match="proposal_id nor label_id"):
         read_boxes(pa.table({"x": [1.0]}))
 
