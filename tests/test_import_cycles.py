@@ -7,8 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 REPO = Path(__file__).resolve().parents[1]
 TOOL = REPO / "tools" / "import_cycles.py"
 
@@ -28,20 +26,9 @@ def _tree(root: Path, files: dict[str, str]) -> Path:
     return root
 
 
-@pytest.mark.xfail(strict=False, reason="cycles owned by other slices of issue #12 remain: "
-                   "data.adapters <-> data.kitti/nuscenes, models.teacher <-> models.transfer, "
-                   "runtime.fit <-> runtime.runner")
 def test_package_has_no_import_cycles():
     cycles = _tool().find_cycles(REPO)
     assert cycles == [], "\n".join(" -> ".join(path) for _, path in cycles)
-
-
-def test_lifting_and_eval_have_no_import_cycles():
-    cycles = _tool().find_cycles(REPO)
-    ours = [path for members, path in cycles
-            if any(m.startswith(("labelfactory.lifting", "labelfactory.eval", "labelfactory.geometry"))
-                   for m in members)]
-    assert ours == []
 
 
 def test_finds_a_cycle_through_type_checking_and_relative_imports(tmp_path):
