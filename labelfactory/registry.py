@@ -7,7 +7,9 @@ extension is adding a module that defines it.
 
 from __future__ import annotations
 
+import functools
 import importlib
+import operator
 import pkgutil
 from typing import Callable, TypeVar
 
@@ -29,3 +31,9 @@ def collect(package: str, attr: str, record_type: type[T], key: Callable[[T], st
                 raise ValueError(f"{package}: {attr} {name!r} is registered twice")
             found[name] = record
     return found
+
+
+@functools.cache
+def registered(package: str, attr: str, record_type: type[T], key_attr: str) -> dict[str, T]:
+    """:func:`collect` keyed by the records' ``key_attr`` attribute, collected once per process."""
+    return collect(package, attr, record_type, operator.attrgetter(key_attr))

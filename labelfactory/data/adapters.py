@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
 from labelfactory.classes import CategoryMap
 from labelfactory.data.frame import Frame
-from labelfactory.registry import collect
+from labelfactory.registry import registered
 
 #: the kind of a ``[dataset]`` section that names none.
 DEFAULT_KIND = "synthetic"
@@ -113,14 +113,9 @@ class AdapterKind:
     categories: CategoryMap
 
 
-_KINDS: dict[str, AdapterKind] = {}
-
-
 def adapter_kinds() -> dict[str, AdapterKind]:
     """kind -> :class:`AdapterKind` for every ``ADAPTER`` defined in a module of :mod:`labelfactory.data`."""
-    if not _KINDS:
-        _KINDS.update(collect("labelfactory.data", "ADAPTER", AdapterKind, lambda k: k.kind))
-    return _KINDS
+    return registered("labelfactory.data", "ADAPTER", AdapterKind, "kind")
 
 
 _KIND_MODELS: dict[tuple[str, ...], type[BaseModel]] = {}

@@ -14,7 +14,7 @@ from typing import Any, Callable
 from pydantic import BaseModel
 
 from labelfactory.detectors.base import Detector2D
-from labelfactory.registry import collect
+from labelfactory.registry import registered
 
 
 def _no_inputs(section: Any) -> list[str]:
@@ -39,11 +39,6 @@ class Backend:
     external_inputs: Callable[[Any], list[str]] = _no_inputs
 
 
-_BACKENDS: dict[str, Backend] = {}
-
-
 def backends() -> dict[str, Backend]:
     """name -> :class:`Backend` for every ``BACKEND`` defined in a module of :mod:`labelfactory.detectors`."""
-    if not _BACKENDS:
-        _BACKENDS.update(collect("labelfactory.detectors", "BACKEND", Backend, lambda b: b.name))
-    return _BACKENDS
+    return registered("labelfactory.detectors", "BACKEND", Backend, "name")
