@@ -10,11 +10,18 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import threading
+import time
 from typing import Any, Callable, Iterator, Protocol
 
-from labelfactory.errors import LabelFactoryError
+from labelfactory.errors import ConfigError, LabelFactoryError, StageError
 
 log = logging.getLogger(__name__)
+#: How long to wait for a scheduler to answer, for tasks to finish between liveness checks, and
+#: for a worker to appear on a cluster that has none before giving up.
+CONNECT_TIMEOUT_S = 30.0
+POLL_S = 2.0
+NO_WORKERS_TIMEOUT_S = 60.0
 
 
 class Executor(Protocol):
@@ -83,27 +90,25 @@ class DaskExecutor:
     def __init__(self, address: str | None = None, workers: int = 2, retries: int = 1):
         from distributed import Client, LocalCluster
 
-        from labelfactory.errors import ConfigError
-
         address = address or os.environ.get("DASK_SCHEDULER_ADDRESS") or None
         self.retries = retries
         self._cluster = None
         if address:
-            try:
-                self.client = Client(address, timeout="30s")
-            except (ValueError, OSError, TimeoutError) as exc:
-                raise ConfigError(f"cannot connect to the dask scheduler {address}: {exc}", where="--scheduler",
-                                  fix="start one with `dask scheduler` (and `dask worker ADDRESS`), or check the address "
-                                      "(tcp://HOST:PORT); omit --scheduler to run locally") from None
+            self.client = _connect(address)
         else:
-            self._cluster = LocalCluster(
-                n_workers=workers,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
-            )
-            self.client = Client(self._cluster)
+            try:
+                self._cluster = LocalCluster(
+                    n_workers=workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=None,
+                    silence_logs=logging.ERROR,
+                    env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+                )
+                self.client = Client(self._cluster)
+            except Exception as exc:  # noqa: BLE001 - a worker died while the cluster started
+                raise StageError(f"the local dask cluster could not start: {exc}", where="--workers",
+                                 fix="rerun (finished shards are kept); if it keeps failing run serially with --workers 1") from None
 
     @property
     def address(self) -> str:
@@ -128,26 +133,76 @@ class DaskExecutor:
         return None
 
     def run(self, fn: Callable, tasks: list, keys: list[str], resources: dict | None = None) -> Iterator[tuple[Any, Any]]:
-        from distributed import as_completed
+        from distributed import wait
 
         if not tasks:
             return
         futures = self.client.map(functools.partial(guarded, fn), tasks, key=keys, pure=False, retries=self.retries,
                                   resources=self._usable_resources(resources))
         task_of = {f.key: t for f, t in zip(futures, tasks)}
-        for fut in as_completed(futures, raise_errors=False):
-            task = task_of[fut.key]
-            if fut.status == "finished":
-                result = fut.result()
-            else:
-                result = fut.exception()
-            fut.release()
-            yield task, result
+        pending = set(futures)
+        alone_since: float | None = None
+        while pending:
+            try:
+                done, pending = wait(pending, timeout=POLL_S, return_when="FIRST_COMPLETED")
+            except TimeoutError:  # nothing finished within POLL_S
+                done = set()
+            for fut in done:
+                result = fut.result() if fut.status == "finished" else fut.exception()
+                fut.release()
+                yield task_of[fut.key], result
+            if done:
+                alone_since = None
+                continue
+            if self._live_workers():
+                alone_since = None
+            elif alone_since is None:
+                alone_since = time.monotonic()
+            elif time.monotonic() - alone_since > NO_WORKERS_TIMEOUT_S:
+                for fut in pending:
+                    fut.release()
+                raise StageError(f"the dask cluster has had no live worker for {NO_WORKERS_TIMEOUT_S:.0f} s "
+                                 f"({len(pending)} task(s) waiting)", where=self.address,
+                                 fix="start workers (`dask worker ADDRESS`) or rerun with --workers N; finished shards are kept")
+
+    def _live_workers(self) -> int:
+        try:
+            return len(self.client.scheduler_info().get("workers", {}))
+        except Exception:  # noqa: BLE001 - an unreachable scheduler has no workers for us
+            return 0
 
     def close(self) -> None:
         self.client.close()
         if self._cluster is not None:
             self._cluster.close()
+
+
+def _connect(address: str):
+    """A Client of the scheduler at ``address``, or a ConfigError within :data:`CONNECT_TIMEOUT_S`
+    (also for a port that is not a dask scheduler: an HTTP server, a banner)."""
+    from distributed import Client
+
+    fix = ("start one with `dask scheduler` (and `dask worker ADDRESS`), or check the address "
+           "(tcp://HOST:PORT); omit --scheduler to run locally")
+    box: dict[str, Any] = {}
+
+    def attempt() -> None:
+        try:
+            box["client"] = Client(address, timeout=f"{CONNECT_TIMEOUT_S}s")
+        except BaseException as exc:  # noqa: BLE001 - reported below (MemoryError from a banner included)
+            box["error"] = exc
+
+    thread = threading.Thread(target=attempt, daemon=True, name="dask-connect")
+    thread.start()
+    thread.join(CONNECT_TIMEOUT_S + 5.0)
+    if thread.is_alive():
+        raise ConfigError(f"no dask scheduler answered at {address} within {CONNECT_TIMEOUT_S:.0f} s "
+                          "(is it a dask scheduler port?)", where="--scheduler", fix=fix)
+    if "error" in box:
+        exc = box["error"]
+        raise ConfigError(f"cannot connect to the dask scheduler {address}: {type(exc).__name__}: {exc}"[:400],
+                          where="--scheduler", fix=fix)
+    return box["client"]
 
 
 def make_executor(workers: int = 1, scheduler: str = "", retries: int = 1):

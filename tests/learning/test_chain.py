@@ -17,9 +17,12 @@ from labelfactory.store.shards import read_stage
 from tests.learning.conftest import VAL_SCENE, link_run
 
 
-def test_stage_registry_order():
-    names = list(all_stages())
-    assert names[-6:] == ["teacher", "refine", "teacher_heatmaps", "fuse", "student", "predict"]
+def test_stage_registry_order_puts_every_stage_after_its_inputs():
+    stages = all_stages()
+    names = list(stages)
+    assert {"teacher", "refine", "teacher_heatmaps", "fuse", "student", "predict"} <= set(names)
+    for name, stage in stages.items():
+        assert all(names.index(i) < names.index(name) for i in stage.inputs), name
 
 
 def test_fuse_consumes_refine(chain_run):
