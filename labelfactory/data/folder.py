@@ -105,7 +105,9 @@ class FolderAdapter:
         if not self.root.is_dir():
             raise DataError("dataset folder not found", where=self.root, fix="set dataset.root to the exported folder")
         calib = _read_json(self.calib_path, "calibration file")
-        self.lidar_format = calib.get("lidar_format", DEFAULT_LIDAR_FORMAT) if isinstance(calib, dict) else None
+        if not isinstance(calib, dict):
+            raise DataError("the calibration file must hold a JSON object", where=self.calib_path, fix=f"fix the file ({_LAYOUT})")
+        self.lidar_format = calib.get("lidar_format", DEFAULT_LIDAR_FORMAT)
         if self.lidar_format not in LIDAR_FORMATS:
             raise DataError(f"lidar_format {self.lidar_format!r} is not a known format", where=self.calib_path,
                             fix=f"set lidar_format to one of {sorted(LIDAR_FORMATS)}")

@@ -120,6 +120,9 @@ def test_bad_calibration_names_the_file_and_the_fix(folder, edit, what, fix):
 
 def test_missing_or_broken_calibration_file(folder):
     root, _ = folder
+    (root / "calib.json").write_text("[]")
+    with pytest.raises(DataError, match="must hold a JSON object"):
+        FolderAdapter(root)
     (root / "calib.json").write_text("{not json")
     with pytest.raises(DataError, match="not readable JSON") as err:
         FolderAdapter(root)
