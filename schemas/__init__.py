@@ -137,6 +137,16 @@ LABELS = pa.schema(
     ]
 )
 
+#: track: the final label pool, the fused pool refined over whole scenes; one row per box.
+TRACKED_LABELS = pa.schema(
+    [
+        *LABELS,
+        field("track_id", pa.string(), "track of the row, '<scene>:<k>' ('' for seen GT and frames without a sequence)"),
+        field("track_changed", pa.list_(pa.string()), "fields the track changed: size, yaw, center, velocity, score, "
+              "class; 'added' for a box the track interpolated into a gap frame (source 'track')"),
+    ]
+)
+
 #: teacher_heatmaps: one row per heatmap proposal of the frozen teacher (the HPD targets).
 HEATMAP_PROPOSALS = pa.schema(
     [
@@ -168,6 +178,7 @@ SCHEMAS: dict[str, pa.Schema] = {
     "proposals": PROPOSALS,
     "matches": MATCHES,
     "labels": LABELS,
+    "tracked_labels": TRACKED_LABELS,
     "heatmap_proposals": HEATMAP_PROPOSALS,
     "failures": FAILURES,
 }
