@@ -103,11 +103,45 @@ def run(
 ):
     """Run every missing or stale stage in dependency order (resumes partial runs)."""
     cfg = _load(config, set_, workers, scheduler, on_error)
-    runner = _runner(cfg)
+    _execute(_runner(cfg), config, until=until, force=force)
+
+
+class _Terminated(BaseException):
+    """SIGTERM, raised in the driver like KeyboardInterrupt (stage code never catches it)."""
+
+
+def _execute(runner, config_path: Path | None, **selection) -> None:
+    """``runner.run(**selection)``; on SIGINT/SIGTERM one line on what was kept and how to resume
+    (exit 130 / 143), otherwise the end-of-run summary."""
+    import signal
+    import threading
+    import time
+
+    from labelfactory import summary
+
+    def on_term(signum, frame):
+        raise _Terminated()
+
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, on_term) if main else None
+    t0 = time.time()
     try:
-        runner.run(until=until, force=force)
+        runner.run(**selection)
+    except (KeyboardInterrupt, _Terminated) as exc:
+        name = "SIGINT" if isinstance(exc, KeyboardInterrupt) else "SIGTERM"
+        try:
+            runner.store.mark_interrupted(runner.current_stage or "", name)
+        except OSError:
+            pass
+        for line in summary.interrupted(runner, name, config_path):
+            err_console.print(line, highlight=False, markup=False, soft_wrap=True)
+        raise typer.Exit(code=130 if name == "SIGINT" else 143) from None
     finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
         runner.close()
+    for line in summary.finished(runner, time.time() - t0, config_path):
+        err_console.print(line, highlight=False, markup=False, soft_wrap=True)
 
 
 @app.command()
@@ -128,6 +162,13 @@ def status(config: ConfigOpt = None, set_: SetOpt = None):
         reasons = sorted({p.reason for p in ps if not p.fresh})
         table.add_row(name, str(done), str(len(ps)), str(len(ps) - done), str(failed), ", ".join(reasons))
     console.print(table)
+    stopped = runner.store.interrupted()
+    if stopped:
+        import datetime as dt
+
+        when = dt.datetime.fromtimestamp(stopped.get("time", 0), dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+        console.print(f"interrupted ({stopped.get('signal', '?')}) during {stopped.get('stage') or '?'} at {when}; "
+                      f"resume with: labelfactory run{f' -c {config}' if config else ''}", highlight=False, markup=False)
 
 
 @app.command()
@@ -275,11 +316,7 @@ def _stage_command(name: str, description: str):
         on_error: OnErrorOpt = None,
     ):
         cfg = _load(config, set_, workers, scheduler, on_error)
-        runner = _runner(cfg)
-        try:
-            runner.run(only=[name], force=[name] if force else None)
-        finally:
-            runner.close()
+        _execute(_runner(cfg), config, only=[name], force=[name] if force else None)
 
     command.__doc__ = f"Run stage [bold]{name}[/]: {description} (upstream stages must be fresh)."
     command.__name__ = f"stage_{name}"

@@ -47,6 +47,8 @@ class Runner:
         self.executor = executor
         self.progress = StageProgress(console=console)
         self._token = uuid.uuid4().hex
+        self.current_stage: str | None = None  # the stage being planned or run (for interruption notes)
+        self.results: list[StageResult] = []
 
     # ------------------------------------------------------------------ queries
     @property
@@ -80,7 +82,7 @@ class Runner:
         if only:
             targets = [n for n in self.dag.order if n in only]
         needed = {n for t in targets for n in self.dag.upstream(t)}
-        results: list[StageResult] = []
+        results = self.results = []
         self.store.create(self.config.run.name)
         with self.store.lock():
             self.store.write_config(config_toml(self.config))
@@ -88,6 +90,7 @@ class Runner:
             for name in self.dag.order:
                 if name not in needed:
                     continue
+                self.current_stage = name
                 plans[name] = self.planner.plan_stage(name, plans)
                 if name not in targets:
                     stale = sum(not p.fresh for p in plans[name])
@@ -113,6 +116,7 @@ class Runner:
                                      fix=(first["fix"] + "; " if first["fix"] else "")
                                      + "all failures are listed in _failures.parquet of the run directory")
                 self.store.mark_success(name)
+            self.store.clear_interrupted()
         failed = sum(self.failed_frames(r.stage) for r in results)
         if failed:
             raise PartialRunError(f"{failed} frame(s) failed and were skipped; the rest completed",

@@ -7,6 +7,7 @@
       .lock                      flock held by the driver while it runs
       config.toml                the effective config of the last run
       _failures.parquet          every failed frame / shard of every stage (schemas.FAILURES)
+      _interrupted.json          the stage a signal stopped, until a later run finishes
       <stage>/
         part-<shard>.parquet     a map/scene/source shard (reader-visible)
         _manifest/<shard>.json   its record (store.manifest.ShardRecord)
@@ -55,6 +56,7 @@ REPORTS = "reports"
 VIZ = "viz"
 FAILURES_FILE = "_failures.parquet"
 SUCCESS = "_SUCCESS"
+INTERRUPTED = "_interrupted.json"
 _SHARD_ID = re.compile(r"(\d{5}|scene-[A-Za-z0-9_.-]+)")
 
 
@@ -350,6 +352,29 @@ class RunStore:
             raise StageError(f"stage {stage} has no artifact in this run", where=path.parent,
                              fix=f"run it first: labelfactory run --until {stage}")
         return json.loads(path.read_text())
+
+    # ------------------------------------------------------------------ interruptions
+    def mark_interrupted(self, stage: str, signal_name: str) -> None:
+        """Note that a run stopped on a signal while ``stage`` ran (shown by ``status``)."""
+        write_bytes_atomic(self.root / INTERRUPTED, json.dumps({"stage": stage, "signal": signal_name,
+                                                                  "time": time.time()}).encode())
+
+    def clear_interrupted(self) -> None:
+        (self.root / INTERRUPTED).unlink(missing_ok=True)
+
+    def interrupted(self) -> dict | None:
+        """``{stage, signal, time}`` of the last interruption not followed by a finished run, or None."""
+        try:
+            info = json.loads((self.root / INTERRUPTED).read_text())
+            return info if isinstance(info, dict) else None
+        except (OSError, ValueError):
+            return None
+
+    def latest_checkpoint_step(self, stage: str) -> int | None:
+        """The step of the newest resume checkpoint of a fit stage (any cache key), or None."""
+        steps = [int(m.group(1)) for p in (self.stage_dir(stage) / "_work").glob("*/ckpt-*.pt")
+                 if (m := re.fullmatch(r"ckpt-(\d+)\.pt", p.name))]
+        return max(steps) if steps else None
 
     # ------------------------------------------------------------------ failures
     def _failure_path(self, stage: str, shard: str) -> Path:

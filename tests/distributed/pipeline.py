@@ -113,8 +113,10 @@ def assert_no_duplicates(run_dir: Path, stage: str, frames: list[str]) -> None:
 
 
 def temp_leftovers(run_dir: Path) -> list[Path]:
-    """Temp files/folders of atomic writes anywhere in the run (the run lock excepted)."""
-    return [p for p in run_dir.rglob(".*") if p.name != ".lock"]
+    """Temp files/folders of atomic writes anywhere in the run (the run lock and marker excepted)."""
+    from labelfactory.store.run import MARKER
+
+    return [p for p in run_dir.rglob(".*") if p.name not in (".lock", MARKER)]
 
 
 def invoke(*args: str):

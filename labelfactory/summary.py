@@ -1,0 +1,63 @@
+"""What ``labelfactory run`` says when it ends: finished (where the pool is, its rows by source
+and class, failures, the next commands) or interrupted (what was kept, how to resume)."""
+
+from __future__ import annotations
+
+import pyarrow.compute as pc
+
+from labelfactory.progress import duration
+from labelfactory.store.run import RunStore
+
+#: Label stages, most final first: the first one a run holds is "the pool" the summary describes.
+POOL_STAGES = ("track", "fuse")
+
+
+def _config_arg(config_path) -> str:
+    return f" -c {config_path}" if config_path else ""
+
+
+def finished(runner, seconds: float, config_path=None) -> list[str]:
+    store: RunStore = runner.store
+    lines = [f"run finished in {duration(seconds)}: {store.root}"]
+    for r in runner.results:
+        lines.append(f"  {r.stage:<17} {r.computed} computed, {r.reused} reused" + (f", {r.failed_frames} frame(s) skipped" if r.failed_frames else ""))
+    pool = next((s for s in POOL_STAGES if s in runner.stages and store.has_output(s)), None)
+    if pool is not None:
+        tbl = store.read_table(pool, columns=["class_name", "source"])
+        by_source = {k: v for k, v in zip(*_counts(tbl, "source"))}
+        by_class = {k: v for k, v in zip(*_counts(tbl, "class_name"))}
+        lines.append(f"  pool: {store.stage_dir(pool)}  {tbl.num_rows} labels")
+        lines.append("    by source: " + ", ".join(f"{k} {v}" for k, v in by_source.items()))
+        lines.append("    by class:  " + ", ".join(f"{k} {v}" for k, v in by_class.items()))
+    failed = sum(store.failed_frames(n) for n in runner.stages)
+    lines.append(f"  failures: {failed} frame(s), see {store.root / '_failures.parquet'}" if failed else "  failures: none")
+    c = _config_arg(config_path)
+    nxt = [f"labelfactory status{c}"]
+    if pool is not None:
+        nxt += [f"labelfactory report pool{c}", f"labelfactory viz{c} --stage {pool}",
+                f"labelfactory export{c} --stage {pool} --format kitti"]
+    if "predict" in runner.stages and store.has_output("predict"):
+        nxt.append(f"labelfactory eval{c} --stage predict")
+    lines.append("  next: " + " | ".join(nxt))
+    return lines
+
+
+def interrupted(runner, signal_name: str, config_path=None) -> list[str]:
+    store: RunStore = runner.store
+    stage = runner.current_stage or "?"
+    kept = []
+    if stage in runner.stages and runner.stages[stage].kind != "fit":
+        kept.append(f"{len(store.records(stage))} finished shard(s) of {stage}")
+    for name, st in runner.stages.items():
+        step = store.latest_checkpoint_step(name) if st.kind == "fit" else None
+        if step is not None and (name == stage or not store.has_output(name)):
+            kept.append(f"the {name} checkpoint at step {step}")
+    what = ", ".join(kept) if kept else "every finished shard"
+    return [f"interrupted ({signal_name}) during {stage}: kept {what} and everything before it",
+            f"resume with: labelfactory run{_config_arg(config_path)}"]
+
+
+def _counts(tbl, column: str) -> tuple[list, list]:
+    vc = pc.value_counts(tbl[column]).to_pylist() if tbl.num_rows else []
+    vc.sort(key=lambda d: -d["counts"])
+    return [d["values"] for d in vc], [d["counts"] for d in vc]
