@@ -83,6 +83,14 @@ lifting: $(STAMP)  ## fnp vs default vs discovery on 200 synthetic novel4 frames
 real-lifting: $(STAMP)  ## lifting yardsticks on the real nuScenes / KITTI frames
 	$(PY) tools/measure_real_lifting.py
 
+# ---- example configs on the real frames in tests/fixtures (docs/real-data.md) -------------------
+.PHONY: example-kitti example-nuscenes
+example-kitti: $(STAMP)  ## ~1 min: KITTI example (2 real frames, COCO detections) through fuse into runs/example-kitti
+	$(LF) run --until fuse --config configs/examples/kitti.toml $(ARGS)
+
+example-nuscenes: $(STAMP)  ## ~1 min: nuScenes-info example (1 real keyframe, SAM3 detections) through fuse
+	$(LF) run --until fuse --config configs/examples/nuscenes.toml $(ARGS)
+
 bench: $(STAMP)  ## benchmark tables (bench/*.py)
 	for b in bench/*.py; do echo "== $$b"; OMP_NUM_THREADS=1 $(PY) $$b || exit 1; done
 

@@ -5,7 +5,7 @@ Layout of a config file::
     [run]        name, dir, shard_size, workers, scheduler, retries, on_error
     [dataset]    kind, root, ... (the kind's keys)  (labelfactory.data.adapters.DatasetConfig)
     [classes]    split = "novel4" | "novel7" | custom seen/unseen lists
-    [holdout]    val_fraction, seed: train/validation split by scene
+    [holdout]    val_fraction, seed, val_scenes: train/validation split by scene
     [<stage>]    one section per registered stage    (the stage's ``config_type``)
 
 Every section is a pydantic model with ``extra="forbid"``, so unknown or mistyped keys fail with a
@@ -61,16 +61,48 @@ class ClassesSection(Section):
 
 
 class HoldoutSection(Section):
-    """Train/validation split by scene: a scene is held out when a stable hash of its id (and
-    ``seed``) falls below ``val_fraction``. Learning stages train on the rest; pool reports and the
-    ablation measure on held-out scenes only."""
+    """Train/validation split by scene: a scene is held out when it is listed in ``val_scenes``
+    or a stable hash of its id (and ``seed``) falls below ``val_fraction``. Learning stages train
+    on the rest; pool reports, the ablation and the demo's closing table measure on held-out
+    scenes only (:func:`holdout_warnings` names a split with nothing on one side)."""
 
+    #: fraction of scenes held out by a stable hash of the scene id (0 = none by hash).
     val_fraction: float = Field(default=0.25, ge=0.0, lt=1.0)
+    #: salt of that hash.
     seed: int = 0
+    #: scene ids held out in any case (KITTI: frame ids; nuScenes: scene names such as "scene-0061").
+    val_scenes: list[str] = []
 
     def is_val(self, scene_id: str) -> bool:
+        if scene_id in self.val_scenes:
+            return True
         digest = hashlib.sha256(f"{self.seed}:{scene_id}".encode()).digest()
         return int.from_bytes(digest[:8], "big") / 2**64 < self.val_fraction
+
+    def hash_view(self) -> dict:
+        """The section as cache keys hash it (an empty ``val_scenes`` leaves the key as it was)."""
+        data = self.model_dump(mode="json")
+        if not data["val_scenes"]:
+            del data["val_scenes"]
+        return data
+
+
+def holdout_warnings(holdout: HoldoutSection, scenes: list[str]) -> list[str]:
+    """One line per empty side of the split of ``scenes``: no scene held out (every measurement
+    is then on training frames) or no scene left to train on."""
+    val = [s for s in scenes if holdout.is_val(s)]
+    missing = sorted(set(holdout.val_scenes) - set(scenes))
+    out = []
+    if missing:
+        out.append(f"holdout.val_scenes names {len(missing)} scene(s) the dataset does not have: "
+                   f"{', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}")
+    if scenes and not val:
+        out.append(f"0 of {len(scenes)} scenes are held out: reports and eval measure on training frames "
+                   "(set holdout.val_scenes or raise holdout.val_fraction)")
+    elif scenes and len(val) == len(scenes):
+        out.append(f"all {len(scenes)} scenes are held out: 0 remain for training the teacher and student "
+                   "(shorten holdout.val_scenes or lower holdout.val_fraction)")
+    return out
 
 
 GLOBAL_SECTIONS = ("run", "dataset", "classes", "holdout")

@@ -18,7 +18,6 @@ is set from ``classes``. Artifact: ``model.pt`` + ``model.json``.
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from typing import Literal
 
@@ -30,10 +29,10 @@ from labelfactory.data.frame import Frame
 from labelfactory.errors import StageError
 from labelfactory.boxes import Boxes
 from labelfactory.label_policy import is_train_frame, pseudo_labels, seen_gt, tables_by_frame
-from labelfactory.models import HeatmapProposals, InputSpec, StudentConfig, TrainConfig, build_model, make_sample, train
+from labelfactory.models import HeatmapProposals, InputSpec, StudentConfig, TrainConfig, make_sample
 from labelfactory.models.checkpoint import save_artifact
-from labelfactory.models.history import HistoryLog, history_summary
-from labelfactory.models.schedule import FrameBatches, training_schedule
+from labelfactory.models.history import history_summary
+from labelfactory.models.train import fit_items
 from labelfactory.runtime.stage import FitContext, Stage
 from labelfactory.schemas.codecs import read_boxes
 
@@ -67,10 +66,6 @@ class StudentItem:
     teacher: HeatmapProposals | None
 
 
-def model_config(cfg: StudentStageConfig, unseen: tuple[str, ...]) -> StudentConfig:
-    return StudentConfig.model_validate({**cfg.model.model_dump(), "unseen_classes": tuple(unseen)})
-
-
 def training_items(ctx: FitContext, cfg: StudentStageConfig, hpd: bool) -> list[StudentItem]:
     split = ctx.config.classes.split_obj()
     frames = [f for f in ctx.frames() if is_train_frame(f, ctx.config.holdout)]
@@ -101,16 +96,13 @@ def training_items(ctx: FitContext, cfg: StudentStageConfig, hpd: bool) -> list[
 def fit(ctx: FitContext) -> None:
     cfg: StudentStageConfig = ctx.cfg
     split = ctx.config.classes.split_obj()
-    mcfg = model_config(cfg, split.unseen)
+    mcfg = cfg.model.with_unseen(split.unseen)
     spec = InputSpec.for_student(mcfg)
     items = training_items(ctx, cfg, mcfg.hpd.enabled)
-    batches = FrameBatches(
-        items, lambda it: make_sample(it.frame, spec, it.boxes, it.classes, velocity=it.velocity, teacher_proposals=it.teacher),
-        cfg.frames_per_batch, cfg.train.seed)
-    schedule = training_schedule(cfg.train, cfg.epochs, batches.batches_per_epoch)
-    model = build_model(mcfg, seed=cfg.seed)
-    log = HistoryLog(ctx.work_dir)
-    train(model, batches, schedule, work_dir=ctx.work_dir, progress=sys.stderr.isatty(), on_step=log)
+    model, schedule, log = fit_items(
+        mcfg, items,
+        lambda it: make_sample(it.frame, spec, it.boxes, it.classes, velocity=it.velocity, teacher_proposals=it.teacher),
+        frames_per_batch=cfg.frames_per_batch, train_cfg=cfg.train, epochs=cfg.epochs, seed=cfg.seed, work_dir=ctx.work_dir)
     unseen = set(split.unseen)
     save_artifact(ctx.out_dir, model, {
         "labels": cfg.labels, "hpd": mcfg.hpd.enabled, "seen_classes": list(split.seen), "unseen_classes": list(split.unseen),

@@ -39,12 +39,12 @@ from labelfactory.geometry.boxes import normalize_yaw
 from labelfactory.boxes import Boxes
 from labelfactory.label_policy import is_train_frame, pseudo_labels, seen_gt, tables_by_frame
 from labelfactory.models import (
-    InputSpec, LocalQueries, TeacherConfig, TrainConfig, build_model, collate, make_local_queries, make_sample, train,
+    InputSpec, LocalQueries, TeacherConfig, TrainConfig, collate, make_local_queries, make_sample,
 )
 from labelfactory.models.checkpoint import save_artifact
-from labelfactory.models.history import HistoryLog, history_summary
-from labelfactory.models.schedule import FrameBatches, training_schedule
+from labelfactory.models.history import history_summary
 from labelfactory.models.teacher_decode import out_of_fold
+from labelfactory.models.train import fit_items
 from labelfactory.models.transfer import OutOfFold, TransferCalibration, calibrate
 from labelfactory.runtime.stage import FitContext, Stage
 from labelfactory.schemas.codecs import read_boxes
@@ -107,10 +107,6 @@ class TeacherItem:
     boxes: np.ndarray
     classes: list[str]
     local: LocalQueries
-
-
-def model_config(cfg: TeacherStageConfig, unseen: tuple[str, ...]) -> TeacherConfig:
-    return TeacherConfig.model_validate({**cfg.model.model_dump(), "unseen_classes": tuple(unseen)})
 
 
 def jittered(gt_boxes: np.ndarray, jitter: LocalJitter, key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -182,15 +178,12 @@ def training_items(ctx: FitContext, cfg: TeacherStageConfig) -> list[TeacherItem
 def fit(ctx: FitContext) -> None:
     cfg: TeacherStageConfig = ctx.cfg
     split = ctx.config.classes.split_obj()
-    mcfg = model_config(cfg, split.unseen)
+    mcfg = cfg.model.with_unseen(split.unseen)
     spec = InputSpec.for_teacher(mcfg)
     items = training_items(ctx, cfg)
-    batches = FrameBatches(items, lambda it: make_sample(it.frame, spec, it.boxes, it.classes, local=it.local),
-                           cfg.frames_per_batch, cfg.train.seed)
-    schedule = training_schedule(cfg.train, cfg.epochs, batches.batches_per_epoch)
-    model = build_model(mcfg, seed=cfg.seed)
-    log = HistoryLog(ctx.work_dir)
-    train(model, batches, schedule, work_dir=ctx.work_dir, progress=sys.stderr.isatty(), on_step=log)
+    model, schedule, log = fit_items(
+        mcfg, items, lambda it: make_sample(it.frame, spec, it.boxes, it.classes, local=it.local),
+        frames_per_batch=cfg.frames_per_batch, train_cfg=cfg.train, epochs=cfg.epochs, seed=cfg.seed, work_dir=ctx.work_dir)
     calibration = transfer_calibration(model, items, lambda it: make_sample(it.frame, spec, local=it.local),
                                        cfg.frames_per_batch)
     if calibration is not None:

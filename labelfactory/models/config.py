@@ -12,7 +12,7 @@ only selects which class channels get the unseen classification weight.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, Self
 
 from pydantic import BaseModel, ConfigDict, field_validator, model_validator
 
@@ -24,21 +24,35 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-def _check_classes(names: tuple[str, ...]) -> tuple[str, ...]:
-    for name in names:
-        check_class(name, where="unseen_classes")
-    return tuple(names)
+class _DetectorModel(_Model):
+    """What the teacher's and the student's configs share: every class of :data:`CLASSES` is
+    predicted, and the subclass's ``unseen_classes`` get the classification weight ``unseen_cls_weight``."""
+
+    @field_validator("unseen_classes", check_fields=False)
+    @classmethod
+    def _unseen(cls, names: tuple[str, ...]) -> tuple[str, ...]:
+        for name in names:
+            check_class(name, where="unseen_classes")
+        return tuple(names)
+
+    @property
+    def num_classes(self) -> int:
+        return len(CLASSES)
+
+    def class_weights(self) -> list[float]:
+        """Per-class classification weight over :data:`CLASSES`: ``unseen_cls_weight`` for unseen
+        classes, else 1."""
+        w = [1.0] * len(CLASSES)
+        for name in self.unseen_classes:
+            w[CLASS_INDEX[name]] = float(self.unseen_cls_weight)
+        return w
+
+    def with_unseen(self, unseen_classes) -> Self:
+        """This configuration (validated again) with ``unseen_classes`` set, as the stages train it."""
+        return type(self).model_validate({**self.model_dump(), "unseen_classes": tuple(unseen_classes)})
 
 
-def class_weight_vector(unseen_classes: tuple[str, ...], unseen_weight: float) -> list[float]:
-    """Per-class weight over :data:`CLASSES`: ``unseen_weight`` for ``unseen_classes``, else 1."""
-    w = [1.0] * len(CLASSES)
-    for name in unseen_classes:
-        w[CLASS_INDEX[name]] = float(unseen_weight)
-    return w
-
-
-class TeacherConfig(_Model):
+class TeacherConfig(_DetectorModel):
     """BEVOpen3D teacher: camera BEV (optionally + LiDAR occupancy), global and local streams.
 
     Defaults: the 2-core budget model (64 x 64 BEV of 1.6 m over ±51.2 m, 192 x 96 images, camera
@@ -95,11 +109,6 @@ class TeacherConfig(_Model):
     max_log_scale: float = 2.0  # local corrections scale sizes by at most exp(±this)
     flip_threshold: float = 0.5  # a seen-class local box turns a half turn when P(flip) exceeds this
 
-    @field_validator("unseen_classes")
-    @classmethod
-    def _unseen(cls, names: tuple[str, ...]) -> tuple[str, ...]:
-        return _check_classes(names)
-
     @model_validator(mode="after")
     def _check(self) -> "TeacherConfig":
         if self.local_geometry == "points" and self.local_points == 0:
@@ -137,17 +146,9 @@ class TeacherConfig(_Model):
         return cls(**{**base, **overrides})
 
     @property
-    def num_classes(self) -> int:
-        return len(CLASSES)
-
-    @property
     def needs_points(self) -> bool:
         """Whether the model reads LiDAR points (occupancy BEV or the local point encoding)."""
         return self.lidar or self.local_points > 0
-
-    def class_weights(self) -> list[float]:
-        """Per-class classification weight: ``unseen_cls_weight`` for unseen classes, else 1."""
-        return class_weight_vector(self.unseen_classes, self.unseen_cls_weight)
 
 
 class HPDConfig(_Model):
@@ -168,7 +169,7 @@ class HPDConfig(_Model):
         return self.enabled and step >= self.warmup_steps and (step - self.warmup_steps) % max(self.interval, 1) == 0
 
 
-class StudentConfig(_Model):
+class StudentConfig(_DetectorModel):
     """LiDAR-only CenterPoint-style student. Defaults: the 2-core budget model (128 x 128 BEV of
     0.8 m over ±51.2 m, widths 16-32)."""
 
@@ -195,11 +196,6 @@ class StudentConfig(_Model):
     max_detections: int = 200
     hpd: HPDConfig = HPDConfig()
 
-    @field_validator("unseen_classes")
-    @classmethod
-    def _unseen(cls, names: tuple[str, ...]) -> tuple[str, ...]:
-        return _check_classes(names)
-
     @model_validator(mode="after")
     def _check(self) -> "StudentConfig":
         H, W = self.grid.shape
@@ -221,14 +217,6 @@ class StudentConfig(_Model):
             hpd=HPDConfig(k=16, warmup_steps=0),
         )
         return cls(**{**base, **overrides})
-
-    @property
-    def num_classes(self) -> int:
-        return len(CLASSES)
-
-    def class_weights(self) -> list[float]:
-        """Per-class classification weight: ``unseen_cls_weight`` for unseen classes, else 1."""
-        return class_weight_vector(self.unseen_classes, self.unseen_cls_weight)
 
 
 class TrainConfig(_Model):

@@ -32,8 +32,7 @@ class StudentOutput:
 
 
 class CenterPointStudent(nn.Module):
-    """The student. ``forward(batch) -> StudentOutput``; ``training_loss(batch, step) -> LossResult``
-    (decoding: :func:`labelfactory.models.student_decode.detect`)."""
+    """The student: ``forward(batch) -> StudentOutput``, ``training_loss(batch, step) -> LossResult``."""
 
     kind = "student"
 

@@ -11,6 +11,7 @@ resumed from its last checkpoint continues exactly as an uninterrupted one (same
 from __future__ import annotations
 
 import math
+import sys
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,8 +23,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from labelfactory.errors import StageError
 from labelfactory.models.batch import Batch
-from labelfactory.models.checkpoint import Model, load_latest_checkpoint, save_checkpoint
+from labelfactory.models.checkpoint import Model, build_model, load_latest_checkpoint, save_checkpoint
 from labelfactory.models.config import TrainConfig
+from labelfactory.models.history import HistoryLog
+from labelfactory.models.schedule import FrameBatches, training_schedule
 
 BatchSource = Sequence[Batch] | Callable[[int], Batch]
 
@@ -162,3 +165,21 @@ def train(
                 save_checkpoint(work_dir, step + 1, model, optimizer, cfg.keep_checkpoints)
     model.eval()
     return result
+
+
+def fit_items(
+    model_cfg, items: Sequence, build: Callable, *, frames_per_batch: int, train_cfg: TrainConfig, epochs: float,
+    seed: int, work_dir: str | Path,
+) -> tuple[Model, TrainConfig, HistoryLog]:
+    """A fit stage's training: the model of ``model_cfg`` built with ``seed`` and trained in place on
+    ``items`` (``build(item)`` makes an item's sample; ``frames_per_batch`` items per step,
+    :class:`~labelfactory.models.schedule.FrameBatches` seeded by ``train_cfg.seed``) for ``epochs``
+    passes, at most ``train_cfg.steps`` steps (:func:`~labelfactory.models.schedule.training_schedule`),
+    resumable from ``work_dir``, where the losses are logged too. A progress bar when stderr is a
+    terminal. Returns the model, the schedule it ran and the loss log."""
+    batches = FrameBatches(items, build, frames_per_batch, train_cfg.seed)
+    schedule = training_schedule(train_cfg, epochs, batches.batches_per_epoch)
+    model = build_model(model_cfg, seed=seed)
+    log = HistoryLog(work_dir)
+    train(model, batches, schedule, work_dir=work_dir, progress=sys.stderr.isatty(), on_step=log)
+    return model, schedule, log

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 
 import numpy as np
@@ -130,7 +131,8 @@ def test_killed_training_resumes_to_the_uninterrupted_result(learning_config, up
         link_run(upstream, d, UPSTREAM)
     run_through(learning_config(run_dir=straight, teacher_steps=steps), "teacher")
 
-    real_train = teacher_stage.train
+    loop = importlib.import_module("labelfactory.models.train")  # the module; the package attribute is the function
+    real_train = loop.train
     resumed_from = []
 
     def crash_in_step_5(*args, on_step, **kwargs):
@@ -141,7 +143,7 @@ def test_killed_training_resumes_to_the_uninterrupted_result(learning_config, up
 
         return real_train(*args, on_step=hook, **kwargs)
 
-    monkeypatch.setattr(teacher_stage, "train", crash_in_step_5)
+    monkeypatch.setattr(loop, "train", crash_in_step_5)
     cfg = learning_config(run_dir=killed, teacher_steps=steps)
     with pytest.raises(Killed):
         run_through(cfg, "teacher")
@@ -152,7 +154,7 @@ def test_killed_training_resumes_to_the_uninterrupted_result(learning_config, up
         resumed_from.append(result.resumed_from)
         return result
 
-    monkeypatch.setattr(teacher_stage, "train", spy)
+    monkeypatch.setattr(loop, "train", spy)
     run_through(cfg, "teacher")
     assert resumed_from == [3]  # the last checkpoint before the crash (checkpoint_every=3)
     a, b = _state(straight / "teacher" / "artifact" / "model.pt"), _state(killed / "teacher" / "artifact" / "model.pt")

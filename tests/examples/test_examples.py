@@ -1,0 +1,71 @@
+"""The example configs run from a fresh clone on the fixtures the repo ships (CI runs them here).
+
+Each ``configs/examples/*.toml`` runs through ``fuse`` into a temporary run directory (the
+relative paths of the configs resolve against the repo root, as for ``make example-*``), and the
+pool holds GT copies of seen classes plus pseudo labels of unseen ones. The COCO detections of the
+KITTI example are exactly what ``tools/kitti_coco_detections.py`` makes from the fixture.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import pytest
+
+from labelfactory.config import load_config
+from labelfactory.runtime.runner import Runner
+from labelfactory.store.run import RunStore
+from tests.conftest import REPO
+
+EXAMPLES = REPO / "configs" / "examples"
+
+
+def _tool():
+    spec = importlib.util.spec_from_file_location("kitti_coco_detections", REPO / "tools" / "kitti_coco_detections.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_every_example_config_is_tested():
+    assert sorted(p.stem for p in EXAMPLES.glob("*.toml")) == ["kitti", "nuscenes"]
+
+
+def test_kitti_coco_detections_are_what_the_tool_makes(tmp_path):
+    made = _tool().write(REPO / "tests" / "fixtures" / "real" / "kitti", tmp_path)
+    for path in made:
+        assert path.read_text() == (EXAMPLES / "kitti" / path.name).read_text(), (
+            f"configs/examples/kitti/{path.name} is stale: rerun "
+            "`python tools/kitti_coco_detections.py tests/fixtures/real/kitti configs/examples/kitti`")
+    coco = json.loads(made[0].read_text())
+    labelled = sum(1 for f in (REPO / "tests/fixtures/real/kitti/training/label_2").glob("*.txt")
+                   for line in f.read_text().splitlines() if line.split() and line.split()[0] != "DontCare")
+    assert len(coco["annotations"]) == labelled == 24
+
+
+@pytest.mark.parametrize("name, unseen", [("kitti", {"bicycle"}), ("nuscenes", None)])
+def test_example_runs_through_fuse(name, unseen, tmp_path, monkeypatch):
+    monkeypatch.chdir(REPO)
+    cfg = load_config(EXAMPLES / f"{name}.toml", [f'run.dir="{tmp_path / name}"'])
+    runner = Runner(cfg)
+    try:
+        runner.run(until="fuse")
+    finally:
+        runner.close()
+    store = RunStore(cfg.run.dir)
+    assert all(p.fresh for ps in runner.plan(["ingest", "detect2d", "gbs", "match", "teacher", "refine", "fuse"]).values()
+               for p in ps)
+    det = store.read_table("detect2d")
+    fmt = cfg.detect2d.file.format
+    assert det.num_rows > 0 and set(det.column("detector").to_pylist()) == {f"file:{fmt}"}
+    pool = store.read_table("fuse")
+    sources = pool.column("source").to_pylist()
+    classes = pool.column("class_name").to_pylist()
+    split = cfg.classes.split_obj()
+    assert "gt" in sources and any(s != "gt" for s in sources), f"{name}: pool has no pseudo labels: {set(sources)}"
+    assert {c for c, s in zip(classes, sources) if s == "gt"} <= set(split.seen)
+    pseudo = {c for c, s in zip(classes, sources) if s != "gt"}
+    assert pseudo <= set(split.unseen) and pseudo
+    if unseen is not None:
+        assert pseudo == unseen
