@@ -60,6 +60,10 @@ class KittiLabels:
     def __len__(self) -> int:
         return int(self.location.shape[0])
 
+    def select(self, keep: np.ndarray) -> "KittiLabels":
+        """The rows ``keep`` (a boolean mask or an index array) of every column."""
+        return KittiLabels(**{k: getattr(self, k)[keep] for k in self.__dataclass_fields__})
+
 
 def _type_of(name: str) -> str:
     if name not in CLASS_INDEX:
@@ -141,16 +145,23 @@ def kitti_to_boxes(labels: KittiLabels, lidar2rect: np.ndarray) -> np.ndarray:
     return out
 
 
-def kitti_label_lines(labels: KittiLabels, decimals: int = 4) -> list[str]:
-    """Text lines of ``labels``; floats with ``decimals`` places (OpenPCDet's results use 4)."""
-    f = f"{{:.{decimals}f}}"
+def _number(value: float, decimals: int) -> str:
+    """``value`` with ``decimals`` places; a value that rounds to zero is written without a sign."""
+    text = f"{value:.{decimals}f}"
+    return text.lstrip("-") if float(text) == 0 else text
+
+
+def kitti_label_lines(labels: KittiLabels, decimals: int = 4, score_decimals: int | None = None) -> list[str]:
+    """Text lines of ``labels``; floats with ``decimals`` places (OpenPCDet's results use 4, KITTI's
+    label files 2), the score with ``score_decimals`` (default ``decimals``)."""
+    score_decimals = decimals if score_decimals is None else score_decimals
     lines = []
     for i in range(len(labels)):
         nums = [labels.alpha[i], *labels.bbox[i], *labels.hwl[i], *labels.location[i], labels.rotation_y[i]]
-        fields = [str(labels.kitti_type[i]), f.format(labels.truncated[i]), str(int(labels.occluded[i]))]
-        fields += [f.format(v) for v in nums]
+        fields = [str(labels.kitti_type[i]), _number(labels.truncated[i], decimals), str(int(labels.occluded[i]))]
+        fields += [_number(v, decimals) for v in nums]
         if not np.isnan(labels.score[i]):
-            fields.append(f.format(labels.score[i]))
+            fields.append(_number(labels.score[i], score_decimals))
         lines.append(" ".join(fields))
     return lines
 
@@ -172,7 +183,7 @@ def write_kitti_labels(
     """
     labels, visible = boxes_to_kitti(boxes, names, camera, lidar2rect, scores)
     keep = visible if visible_only else np.ones(len(labels), dtype=bool)
-    subset = KittiLabels(**{k: getattr(labels, k)[keep] for k in labels.__dataclass_fields__})
+    subset = labels.select(keep)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = "\n".join(kitti_label_lines(subset, decimals))

@@ -2,7 +2,8 @@
 
 GT comes from the ingest frames (all classes); predictions from any stage in the ``labels`` /
 ``proposals`` schema. Boxes stay in each frame's lidar frame (the metric is invariant to the rigid
-lidar -> global motion), with ego translations for the class-range filter.
+lidar -> global motion), with ego translations for the class-range filter. On a KITTI run the KITTI
+3D/BEV AP_R40 table (:mod:`labelfactory.eval.kitti`, GT from the label files) follows.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import pyarrow.compute as pc
 from labelfactory.data.rows import gt_table
 from labelfactory.errors import StageError
 from labelfactory.eval.boxes import EvalBoxes
+from labelfactory.eval.kitti import eval_kitti_run, kitti_table
 from labelfactory.eval.nuscenes import DetectionMetrics, evaluate
 from labelfactory.eval.tables import per_class_table, summary_table
 from labelfactory.geometry.boxes import transform_points
@@ -76,8 +78,13 @@ def eval_stage(config, stage: str, out_dir: Path | None = None, frames: list[str
     out_dir = Path(out_dir or store.reports_dir(f"eval_{stage}"))
     out_dir.mkdir(parents=True, exist_ok=True)
     md = f"# nuScenes detection metrics: {stage}\n\n{summary_table(metrics, split)}\n\n{per_class_table(metrics, split)}\n"
+    kitti = eval_kitti_run(config, frames_tbl, pred, frames)
+    if kitti is not None:
+        md += f"\n# KITTI AP_R40 (3D and BEV): {stage}\n\n{kitti_table(kitti)}\n"
     (out_dir / "metrics.md").write_text(md)
     summary = {"stage": stage, "mAP": metrics.mean_ap, "NDS": metrics.nd_score, "AP_seen": metrics.ap_seen(split),
                "AP_unseen": metrics.ap_unseen(split), "label_aps": metrics.mean_dist_aps, "tp_errors": metrics.tp_errors}
+    if kitti is not None:
+        summary["kitti_ap_r40"] = kitti.ap
     (out_dir / "metrics.json").write_text(json.dumps(summary, indent=1, default=float))
     return metrics, {"markdown": out_dir / "metrics.md", "json": out_dir / "metrics.json"}
