@@ -282,6 +282,26 @@ def eval_cmd(
     console.print(paths["markdown"].read_text(), highlight=False, markup=False)
 
 
+@app.command("export")
+@handle_errors
+def export_cmd(
+    fmt: Annotated[str, typer.Option("--format", help="kitti, nuscenes-submission, nuscenes-annotations, mmdet3d, openpcdet")],
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    stage: Annotated[str, typer.Option("--stage", help="stage whose boxes are exported (fuse, predict, ...)")] = "fuse",
+    out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/export/FORMAT)")] = None,
+):
+    """Write the pool (or predictions) in a format other tools read; export.json counts what was left out."""
+    from labelfactory.export import export_stage
+
+    cfg = _load(config, set_)
+    paths = export_stage(cfg, stage, fmt, out)
+    info = json.loads(paths[-1].read_text())
+    left = ", ".join(f"{n} {why}" for why, n in info["rows_left_out"].items()) or "none"
+    console.print(f"wrote {len(paths)} file(s) to {paths[-1].parent}: {info['rows_written']} of {info['rows']} rows "
+                  f"of {stage} as {fmt} (left out: {left})", highlight=False, markup=False)
+
+
 @app.command()
 @handle_errors
 def viz(
