@@ -69,8 +69,8 @@ def setup(cfg: Detect2DConfig, config: Any, artifacts: dict[str, Path]) -> Detec
     return backends()[cfg.backend].build(cfg, prompted_classes(config), config)
 
 
-def run_frame(ctx: FrameContext) -> pa.Table:
-    cfg: Detect2DConfig = ctx.cfg
+def run_frame(ctx: FrameContext[Detect2DConfig]) -> pa.Table:
+    cfg = ctx.cfg
     detector: Detector2D = ctx.state if ctx.state is not None else setup(cfg, ctx.config, ctx.artifacts)
     dets = detector.detect(ctx.frame)
     dets = finalize(dets, ctx.frame, min_score=cfg.min_score, nms_iou=cfg.nms_iou if detector.apply_nms else None)

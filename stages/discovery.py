@@ -21,7 +21,7 @@ from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import PROPOSALS
 
 
-def run_frame(ctx: FrameContext) -> pa.Table:
+def run_frame(ctx: FrameContext[DiscoveryConfig]) -> pa.Table:
     frame = ctx.frame
     return discover_frame(frame.points(), frame.cameras, ctx.inputs["detect2d"], ctx.cfg)
 

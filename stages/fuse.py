@@ -61,9 +61,8 @@ def _candidates(ctx: FrameContext, unseen: set[str], sources: list[str]) -> Boxe
     return Boxes.cat(parts)
 
 
-def fuse_frame(ctx: FrameContext) -> pa.Table:
-    cfg: FuseConfig = ctx.cfg
-    split = ctx.config.classes.split_obj()
+def fuse_frame(ctx: FrameContext[FuseConfig]) -> pa.Table:
+    cfg, split = ctx.cfg, ctx.split
     frame = ctx.frame
     cand = _candidates(ctx, set(split.unseen), cfg.sources)
     weights = np.array([cfg.source_weights.get(s, 1.0) for s in cand.sources], dtype=np.float64)

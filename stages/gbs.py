@@ -29,7 +29,7 @@ from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import PROPOSALS
 
 
-def run_frame(ctx: FrameContext) -> pa.Table:
+def run_frame(ctx: FrameContext[GBSConfig]) -> pa.Table:
     frame = ctx.frame
     return lift_frame(frame.points(), frame.cameras, ctx.inputs["detect2d"], ctx.cfg, lidar2ego=frame.lidar2ego)
 

@@ -50,9 +50,8 @@ def assign(gt_rects: np.ndarray, gt_classes: np.ndarray, det_rects: np.ndarray, 
     return sorted((int(r), int(c), float(iou[r, c])) for r, c in zip(rows[keep], cols[keep]))
 
 
-def run_frame(ctx: FrameContext) -> pa.Table:
-    cfg: MatchConfig = ctx.cfg
-    split = ctx.config.classes.split_obj()
+def run_frame(ctx: FrameContext[MatchConfig]) -> pa.Table:
+    cfg, split = ctx.cfg, ctx.split
     frame = ctx.frame
     gt = frame.gt.select(split.seen_mask(frame.gt.classes))  # unseen GT is dropped before anything else reads it
     dets = ctx.inputs["detect2d"].to_pydict()

@@ -27,7 +27,7 @@ def setup(cfg: PredictConfig, config, artifacts):
     return student, InputSpec.for_student(student.cfg)
 
 
-def run_frame(ctx: FrameContext) -> pa.Table:
+def run_frame(ctx: FrameContext[PredictConfig]) -> pa.Table:
     student, spec = ctx.state
     det = detect(student, collate([make_sample(ctx.frame, spec)]), score_threshold=ctx.cfg.score_threshold)[0]
     return labels_table(ctx.frame_id, det.boxes, det.class_names, det.scores, "student",

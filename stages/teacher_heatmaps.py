@@ -32,8 +32,8 @@ def setup(cfg: TeacherHeatmapsConfig, config, artifacts):
     return teacher, InputSpec.for_teacher(teacher.cfg)
 
 
-def run_frame(ctx: FrameContext) -> pa.Table:
-    cfg: TeacherHeatmapsConfig = ctx.cfg
+def run_frame(ctx: FrameContext[TeacherHeatmapsConfig]) -> pa.Table:
+    cfg = ctx.cfg
     teacher, spec = ctx.state
     pred = predict(teacher, collate([make_sample(ctx.frame, spec)]), num_proposals=cfg.k)[0]
     return pred.proposals.to_table(ctx.frame_id, cfg.min_score)

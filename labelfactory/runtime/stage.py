@@ -79,7 +79,7 @@ class SceneContext(Generic[C]):
 
 
 @dataclass
-class FitContext:
+class FitContext(Generic[C]):
     """Everything a fit stage may read.
 
     ``read(stage)`` yields ``(frame, table)`` per frame of an upstream map stage in shard order
@@ -88,7 +88,7 @@ class FitContext:
     crashes (resume checkpoints live there). ``progress(advance, **fields)`` updates the bar.
     """
 
-    cfg: BaseModel
+    cfg: C
     config: Any
     out_dir: Path
     work_dir: Path
@@ -96,6 +96,10 @@ class FitContext:
     read: Callable[[str], Iterator[tuple[Frame, pa.Table]]]
     frames: Callable[[], Iterator[Frame]]
     progress: Callable[..., None] = lambda *a, **k: None
+
+    @property
+    def split(self):
+        return self.config.classes.split_obj()
 
 
 @dataclass(frozen=True)
