@@ -30,23 +30,27 @@ def hand_pool(frames_tbl):
     return LABELS_CODEC.encode(rows)
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tiny_dataset, tmp_path_factory):
-    """(config, ingest table, hand-made pool) of a run of the tiny dataset through ``gbs``."""
+def run_until(run_dir, until: str, *overrides: str):
+    """(config, ingest table, hand-made pool) of a run in ``run_dir`` through ``until``."""
     from labelfactory.config import load_config
     from labelfactory.runtime.runner import Runner
     from labelfactory.store.run import RunStore
 
-    run_dir = tmp_path_factory.mktemp("export_run")
-    cfg = load_config(None, [f'run.dir="{run_dir}"', "run.shard_size=4", 'dataset.kind="nuscenes"',
-                             f'dataset.root="{tiny_dataset}"', 'dataset.version="v1.0-synthetic"'])
+    cfg = load_config(None, [f'run.dir="{run_dir}"', *overrides])
     runner = Runner(cfg)
     try:
-        runner.run(until="gbs")
+        runner.run(until=until)
     finally:
         runner.close()
     frames_tbl = RunStore(cfg.run.dir).read_table("ingest")
     return cfg, frames_tbl, hand_pool(frames_tbl)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny_dataset, tmp_path_factory):
+    """(config, ingest table, hand-made pool) of a run of the tiny dataset through ``gbs``."""
+    return run_until(tmp_path_factory.mktemp("export_run"), "gbs", "run.shard_size=4", 'dataset.kind="nuscenes"',
+                     f'dataset.root="{tiny_dataset}"', 'dataset.version="v1.0-synthetic"')
 
 
 @pytest.fixture

@@ -15,26 +15,16 @@ from labelfactory.eval.kitti_labels import parse_kitti_labels, read_kitti_labels
 from labelfactory.export.kitti import write
 from labelfactory.export.pool import pool_of_tables
 
-from .conftest import hand_pool, same_yaw
+from .conftest import run_until, same_yaw
 
 KITTI = Path(__file__).resolve().parents[1] / "fixtures" / "real" / "kitti"
 
 
 @pytest.fixture(scope="module")
 def kitti_run(tmp_path_factory):
-    from labelfactory.config import load_config
-    from labelfactory.runtime.runner import Runner
-    from labelfactory.store.run import RunStore
-
-    run_dir = tmp_path_factory.mktemp("kitti_export_run")
-    cfg = load_config(None, [f'run.dir="{run_dir}"', 'dataset.kind="kitti"', f'dataset.root="{KITTI}"'])
-    runner = Runner(cfg)
-    try:
-        runner.run(until="ingest")
-    finally:
-        runner.close()
-    frames_tbl = RunStore(cfg.run.dir).read_table("ingest")
-    return cfg, frames_tbl, hand_pool(frames_tbl)
+    """The two real KITTI frames through ingest, and a hand-made pool over them."""
+    return run_until(tmp_path_factory.mktemp("kitti_export_run"), "ingest", 'dataset.kind="kitti"',
+                     f'dataset.root="{KITTI}"')
 
 
 def test_seen_gt_round_trips_to_the_original_label_lines(kitti_run, tmp_path):
