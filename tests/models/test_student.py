@@ -7,9 +7,9 @@ import torch
 
 from labelfactory.classes import CLASS_INDEX
 from labelfactory.geometry.iou import bev_iou
-from labelfactory.models import HPDConfig, InputSpec, StudentConfig, TrainConfig, build_model, collate, detect, make_sample, train
+from labelfactory.models import HPDConfig, InputSpec, StudentConfig, build_model, collate, detect, make_sample
 from labelfactory.models.hpd import extract_proposals
-from tests.models.toy import toy_scene
+from tests.models.toy import overfit, toy_scene
 
 CFG = StudentConfig.tiny()
 C = CFG.num_classes
@@ -30,11 +30,9 @@ def test_forward_shapes():
 
 
 def test_overfits_and_detects_the_training_boxes():
-    model = build_model(CFG, 0)
     s = sample(0)
-    batch = collate([s])
-    result = train(model, [batch], TrainConfig(steps=150, lr=1e-2, warmup_steps=5))
-    losses = [h["loss"] for h in result.history]
+    model, batch, history = overfit(CFG, s, steps=150, lr=1e-2)
+    losses = [h["loss"] for h in history]
     assert np.mean(losses[-3:]) < 0.1 * np.mean(losses[:3])
     det = detect(model, batch)[0]
     assert det.boxes.shape[1] == 7 and np.all(np.diff(det.scores) <= 0) and len(det) <= CFG.max_detections

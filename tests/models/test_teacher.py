@@ -12,7 +12,7 @@ from labelfactory.models import (
 )
 from labelfactory.models.box_coder import apply_correction, encode_correction
 from labelfactory.models.teacher_decode import detect, predict, refine
-from tests.models.toy import toy_scene
+from tests.models.toy import overfit, toy_scene
 
 CFG = TeacherConfig.tiny()
 C = CFG.num_classes
@@ -59,13 +59,11 @@ def test_lidar_option_and_mlp_decoder():
 
 
 def test_overfits_one_batch():
-    model = build_model(CFG, 0)
     frame_sample = sample(0)
-    batch = collate([frame_sample])
-    result = train(model, [batch], TrainConfig(steps=60, lr=5e-3, warmup_steps=5))
-    losses = [h["loss"] for h in result.history]
+    model, batch, history = overfit(CFG, frame_sample, steps=60, lr=5e-3)
+    losses = [h["loss"] for h in history]
     assert np.mean(losses[-3:]) < 0.3 * np.mean(losses[:3])
-    assert result.history[-1]["heatmap"] < 0.5 * result.history[0]["heatmap"]
+    assert history[-1]["heatmap"] < 0.5 * history[0]["heatmap"]
     # Every object is found by a global detection of its class near its centre.
     det = predict(model, batch)[0].detections
     for box, label in zip(frame_sample.boxes, frame_sample.labels):

@@ -10,6 +10,7 @@ import numpy as np
 from labelfactory.classes import CLASS_INDEX
 from labelfactory.data.frame import Camera, Frame
 from labelfactory.geometry.projection import box_to_image_rect
+from labelfactory.models import TrainConfig, build_model, collate, train
 
 GROUND_Z = -1.8
 CLASS_COLOURS = {
@@ -94,3 +95,11 @@ def toy_scene(seed: int = 0, n: int = 4, frame_id: str = "toy-0", **kw):
     frame = toy_frame(frame_id)
     boxes, names = toy_boxes(rng, n, **kw)
     return frame, boxes, names, toy_images(frame, boxes, names), toy_points(rng, boxes)
+
+
+def overfit(cfg, frame_sample, steps: int, lr: float):
+    """A model of ``cfg`` (seed 0) trained on the one-frame batch of ``frame_sample`` (5 warm-up
+    steps): (model, batch, [per-step loss parts])."""
+    model = build_model(cfg, 0)
+    batch = collate([frame_sample])
+    return model, batch, train(model, [batch], TrainConfig(steps=steps, lr=lr, warmup_steps=5)).history
