@@ -11,7 +11,8 @@ misses the camera image are not written (KITTI labels are per image); ``export.j
   ``truncated``, ``occluded``, ``alpha`` and the 2D box from line ``k`` of the original label file
   (they are annotations, not geometry) and its 3D fields from the pool, so its numeric fields equal
   the original line byte for byte.
-* Other datasets: the frame's first camera; the label frame is that camera's frame
+* Other datasets: the frame's first camera (``dataset.cameras`` order; for nuScenes
+  ``CAM_FRONT``, as nuscenes-devkit's ``export_kitti.py``); the label frame is that camera's frame
   (``lidar2cam``), and ``calib/`` holds ``P0..P3 = [K | 0]``, ``R0_rect = I``,
   ``Tr_velo_to_cam = lidar2cam[:3]`` (so ``P2 @ R0_rect @ Tr_velo_to_cam = K @ lidar2cam``).
   ``truncated`` and ``occluded`` are 0 (KITTI's evaluation reads them for GT only).

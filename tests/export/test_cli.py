@@ -41,6 +41,8 @@ def test_unknown_format_and_missing_stage_are_clear_errors(tiny_run, tmp_path):
     assert result.exit_code == 2 and "unknown export format 'coco'" in result.output and "openpcdet" in result.output
     result = CliRunner().invoke(app, ["export", "--format", "kitti", "--stage", "fuse", *args])
     assert result.exit_code != 0 and "run it first" in result.output
+    result = CliRunner().invoke(app, ["export", "--format", "kitti", "--stage", "detect2d", *args])
+    assert result.exit_code == 2 and "holds no 3D boxes" in result.output and "fuse" in result.output
 
 
 def test_export_stage_into_a_chosen_folder(tiny_run, tmp_path):
