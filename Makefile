@@ -96,3 +96,7 @@ bench: $(STAMP)  ## benchmark tables (bench/*.py)
 
 clean:  ## remove RUN
 	rm -rf $(RUN)
+
+.PHONY: export
+export: $(STAMP)  ## seconds: STAGE (fuse) of RUN as FORMAT (kitti, nuscenes-submission, nuscenes-annotations, mmdet3d, openpcdet) into RUN/export/FORMAT
+	$(call LFRUN,export --stage $(or $(STAGE),fuse) --format $(or $(FORMAT),kitti))
