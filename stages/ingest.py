@@ -15,6 +15,7 @@ import pyarrow as pa
 from labelfactory.config import Section
 from labelfactory.data.rows import frame_to_row, frames_table
 from labelfactory.errors import DataError
+from labelfactory.imageio import read_image
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import FRAMES
 
@@ -29,7 +30,7 @@ class IngestConfig(Section):
 
 def _check_image(cam) -> None:
     """Decode a camera image and check its size against the calibration."""
-    image = cv2.imread(str(cam.image_path), cv2.IMREAD_UNCHANGED)
+    image = read_image(cam.image_path, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise DataError(f"image of {cam.name} cannot be decoded (corrupt or not an image)", where=cam.image_path,
                         fix="re-copy the image, or drop the frame")

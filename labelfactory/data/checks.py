@@ -106,7 +106,9 @@ def read_image_size(path: str | Path) -> tuple[int, int]:
         raise DataError(f"image unreadable: {exc}", where=path, fix="check permissions / re-copy the file") from None
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    from labelfactory.imageio import read_image
+
+    img = read_image(path, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise DataError("image cannot be decoded", where=path, fix="re-copy the file (it is corrupt or not an image)")
     return int(img.shape[1]), int(img.shape[0])

@@ -1,4 +1,8 @@
-"""Frame <-> ``frames`` row codec (schemas.FRAMES). Sensor data stays on disk, referenced by path."""
+"""Frame <-> ``frames`` row codec (schemas.FRAMES). Sensor data stays on disk, referenced by path.
+
+Paths are stored as UTF-8 text: a sensor file whose name is not valid UTF-8 is a
+:class:`~labelfactory.errors.DataError` naming it (escaped) and asking for a rename.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +10,21 @@ import numpy as np
 import pyarrow as pa
 
 from labelfactory.data.frame import Camera, Frame, GTBoxes
+from labelfactory.errors import DataError
 from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.schemas import FRAMES
+
+
+def _text_path(path: object, what: str, frame_id: str) -> str:
+    """``path`` as a str the frame index can store (valid UTF-8)."""
+    text = str(path)
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        shown = text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+        raise DataError(f"{what} of frame {frame_id} has a file name that is not valid UTF-8", where=shown,
+                        fix="rename the file (and its dataset record) to a UTF-8 name") from None
+    return text
 
 
 def frame_to_row(frame: Frame, num_points: int) -> dict:
@@ -17,7 +34,7 @@ def frame_to_row(frame: Frame, num_points: int) -> dict:
         "scene_id": frame.scene_id,
         "timestamp": int(frame.timestamp),
         "dataset": frame.dataset,
-        "lidar_path": str(frame.lidar_path),
+        "lidar_path": _text_path(frame.lidar_path, "the lidar file", frame.frame_id),
         "lidar_format": frame.lidar_format,
         "num_points": int(num_points),
         "lidar2ego": np.asarray(frame.lidar2ego, dtype=np.float64).reshape(-1).tolist(),
@@ -25,7 +42,7 @@ def frame_to_row(frame: Frame, num_points: int) -> dict:
         "cameras": [
             {
                 "name": c.name,
-                "image_path": str(c.image_path),
+                "image_path": _text_path(c.image_path, f"the {c.name} image", frame.frame_id),
                 "K": c.K.reshape(-1).tolist(),
                 "lidar2cam": c.lidar2cam.reshape(-1).tolist(),
                 "width": int(c.width),

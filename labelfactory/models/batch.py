@@ -28,6 +28,7 @@ from labelfactory.classes import CLASS_INDEX, check_class
 from labelfactory.data.frame import Camera, Frame
 from labelfactory.data.lidar import lidar_format as get_lidar_format
 from labelfactory.errors import DataError
+from labelfactory.imageio import read_image
 from labelfactory.models.config import StudentConfig, TeacherConfig
 from labelfactory.models.grid import BEVGrid
 from labelfactory.models.hpd import HeatmapProposals
@@ -178,7 +179,7 @@ def make_local_queries(
 def load_camera_image(camera: Camera) -> np.ndarray:
     """RGB uint8 (H, W, 3) image of ``camera``; raises :class:`DataError` when missing, unreadable or
     not of the calibrated size."""
-    img = cv2.imread(str(camera.image_path), cv2.IMREAD_COLOR)
+    img = read_image(camera.image_path, cv2.IMREAD_COLOR)
     if img is None:
         raise DataError("image missing or unreadable", where=camera.image_path, fix="check the dataset root and the image file")
     check_image_size(img, camera)

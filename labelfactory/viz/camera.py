@@ -19,6 +19,7 @@ from labelfactory.data.frame import Camera, Frame
 from labelfactory.errors import DataError
 from labelfactory.geometry.boxes import BOX_EDGES, as_boxes, box_corners, transform_points
 from labelfactory.geometry.projection import MIN_DEPTH
+from labelfactory.imageio import read_image
 from labelfactory.viz.colors import GT_SOURCE, source_bgr
 from labelfactory.viz.draw import (
     HEADER_LINE_PX,
@@ -146,7 +147,7 @@ def render_cameras(
 
 
 def _read_image(cam: Camera, frame_id: str, scale: float) -> np.ndarray:
-    img = cv2.imread(cam.image_path, cv2.IMREAD_COLOR)
+    img = read_image(cam.image_path, cv2.IMREAD_COLOR)
     if img is None:
         raise DataError(f"camera image of frame {frame_id} is missing or unreadable", where=cam.image_path,
                         fix="check the dataset root and that the image was copied")

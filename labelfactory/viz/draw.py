@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from labelfactory.errors import DataError
+from labelfactory.imageio import write_image
 from labelfactory.viz.colors import BACKGROUND_RGB, legend_order, rgb_to_bgr, source_bgr, source_family
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -57,7 +58,7 @@ def write_png(path: str | Path, img: np.ndarray) -> Path:
     """Write ``img`` as PNG, creating parent folders; raises :class:`DataError` on failure."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), img):
+    if not write_image(path, img):
         raise DataError("could not write PNG", where=path, fix="check the folder is writable and the name ends in .png")
     return path
 

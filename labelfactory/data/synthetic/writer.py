@@ -30,6 +30,7 @@ from labelfactory.data.synthetic.catalog import (
 )
 from labelfactory.geometry.rotations import matrix_to_quaternion
 from labelfactory.errors import DataError
+from labelfactory.imageio import write_image
 
 LIDAR = "LIDAR_TOP"
 #: 2018-08-01 00:00:00 UTC in microseconds: the first scene's first keyframe.
@@ -188,7 +189,7 @@ class NuScenesWriter:
     def finish(self) -> Path:
         """Write the map mask and every table; returns the table folder."""
         (self.root / "maps").mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(self.root / MAP_FILE), np.zeros((16, 16), dtype=np.uint8))
+        write_image(self.root / MAP_FILE, np.zeros((16, 16), dtype=np.uint8))
         self.tables["map"] = [{"token": self.token("map"), "log_tokens": [r["token"] for r in self.tables["log"]],
                                "category": "semantic_prior", "filename": MAP_FILE}]
         table_dir = self.root / self.version
