@@ -52,10 +52,10 @@ def to_box_frame(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
     return torch.stack([d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c, d[..., 2]], dim=-1)
 
 
-def point_priority(n: int) -> torch.Tensor:
+def point_priority(n: int, device: torch.device | str = "cpu") -> torch.Tensor:
     """A fixed pseudo-random priority (n,) float64 of a frame's points (Knuth's multiplicative hash of
     the index: distinct values, the same for the same frame whatever batch it is in)."""
-    return torch.remainder(torch.arange(n, dtype=torch.int64) * 2654435761, 2**32).to(torch.float64)
+    return torch.remainder(torch.arange(n, dtype=torch.int64, device=device) * 2654435761, 2**32).to(torch.float64)
 
 
 @torch.no_grad()
@@ -77,7 +77,7 @@ def gather_box_points(
     """
     m = boxes.shape[0]
     features = points.new_zeros(m, k, POINT_FEATURES)
-    valid = torch.zeros(m, k, dtype=torch.bool)
+    valid = torch.zeros(m, k, dtype=torch.bool, device=points.device)
     if m == 0 or k == 0 or points.shape[0] == 0:
         return BoxPoints(features, valid)
     b = boxes.to(points.dtype)
@@ -90,7 +90,8 @@ def gather_box_points(
             continue
         local = to_box_frame(points[idx], b[rows])  # (Mf, Pf, 3)
         inside = (local.abs() <= window[rows, None, :]).all(dim=-1)
-        score = torch.where(inside, point_priority(idx.numel())[None, :], torch.tensor(-1.0, dtype=torch.float64))
+        score = torch.where(inside, point_priority(idx.numel(), points.device)[None, :],
+                            torch.tensor(-1.0, dtype=torch.float64, device=points.device))
         top, pos = torch.topk(score, min(k, idx.numel()), dim=1)
         keep = top >= 0
         sel = torch.gather(local, 1, pos[..., None].expand(-1, -1, 3)) / half[rows, None, :]

@@ -104,8 +104,8 @@ class PillarEncoder(nn.Module):
         cell, keep = points_to_cells(points, point_batch, self.grid)
         pts, cell = points[keep, :POINT_FEATURES], cell[keep]
         n_cells = batch_size * H * W
-        count = torch.zeros(n_cells, dtype=pts.dtype).index_add_(0, cell, torch.ones_like(pts[:, 0]))
-        mean = torch.zeros(n_cells, 3, dtype=pts.dtype).index_add_(0, cell, pts[:, :3]) / count.clamp(min=1)[:, None]
+        count = pts.new_zeros(n_cells).index_add_(0, cell, torch.ones_like(pts[:, 0]))
+        mean = pts.new_zeros(n_cells, 3).index_add_(0, cell, pts[:, :3]) / count.clamp(min=1)[:, None]
         local = cell % (H * W)
         centre = self.grid.cell_to_world(torch.stack([local % W, local // W], dim=1).to(pts.dtype) + 0.5)
         feats = torch.cat([pts, pts[:, :3] - mean[cell], pts[:, :2] - centre], dim=1)
@@ -122,7 +122,7 @@ def lidar_occupancy(points: torch.Tensor, point_batch: torch.Tensor, batch_size:
     zb = ((points[:, 2] - grid.z_min) / (grid.z_max - grid.z_min) * z_bins).long().clamp(0, z_bins - 1)
     b = cell // (H * W)
     flat = (b * z_bins + zb) * (H * W) + cell % (H * W)
-    occ = torch.zeros(batch_size * z_bins * H * W, dtype=points.dtype)
+    occ = points.new_zeros(batch_size * z_bins * H * W)
     occ[flat[keep]] = 1.0
     return occ.view(batch_size, z_bins, H, W)
 

@@ -31,7 +31,7 @@ class BoxCells:
     def dense(self, grid: BEVGrid) -> torch.Tensor:
         """Dense masks, (num_boxes, H, W) bool."""
         H, W = grid.shape
-        mask = torch.zeros(self.num_boxes, H, W, dtype=torch.bool)
+        mask = torch.zeros(self.num_boxes, H, W, dtype=torch.bool, device=self.ix.device)
         mask[self.box_index, self.iy, self.ix] = True
         return mask
 
@@ -41,7 +41,7 @@ def box_cells(boxes: torch.Tensor, grid: BEVGrid) -> BoxCells:
     b = torch.as_tensor(boxes, dtype=torch.float64)
     b = (b[None] if b.ndim == 1 else b)[:, :7]
     n = b.shape[0]
-    empty = torch.zeros(0, dtype=torch.int64)
+    empty = torch.zeros(0, dtype=torch.int64, device=b.device)
     if n == 0:
         return BoxCells(empty, empty, empty, 0)
     H, W = grid.shape
@@ -55,7 +55,7 @@ def box_cells(boxes: torch.Tensor, grid: BEVGrid) -> BoxCells:
     hi[:, 0].clamp_(-1, W - 1)
     hi[:, 1].clamp_(-1, H - 1)
     span = int((hi - lo + 1).clamp(min=1).max())
-    steps = torch.arange(span)
+    steps = torch.arange(span, device=b.device)
     ix = lo[:, 0:1] + steps  # (N, S)
     iy = lo[:, 1:2] + steps
     ix_ok = ix <= hi[:, 0:1]

@@ -234,10 +234,10 @@ class BEVTeacher(nn.Module):
         pos = sinusoidal_2d(centre_cell, self.cfg.bev_channels, self.grid.shape)
         # Pad to (B, M_max, ch) so that DEC_phi's self-attention stays within a frame.
         B, m_max, ch = len(local), max(counts), q.shape[1]
-        slot = torch.cat([torch.arange(c) for c in counts])
+        slot = torch.cat([torch.arange(c, device=bev.device) for c in counts])
         q_pad = q.new_zeros(B, m_max, ch)
         pos_pad = q.new_zeros(B, m_max, ch)
-        valid = torch.zeros(B, m_max, dtype=torch.bool)
+        valid = torch.zeros(B, m_max, dtype=torch.bool, device=bev.device)
         q_pad[batch_index, slot] = q
         pos_pad[batch_index, slot] = pos
         valid[batch_index, slot] = True
