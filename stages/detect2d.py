@@ -90,17 +90,7 @@ def external_inputs(cfg: Detect2DConfig) -> list[str]:
     return backends()[cfg.backend].external_inputs(cfg)
 
 
-STAGE = Stage(
-    name="detect2d",
-    version="1",
-    kind="map",
-    config_type=Detect2DConfig,
-    inputs=("ingest",),
-    schema=DETECTIONS_2D,
-    run_frame=run_frame,
-    setup=setup,
-    uses=("classes", "dataset"),
-    shard_metadata=detector_metadata,
-    external_inputs=external_inputs,
-    description="open-vocabulary 2D detections per camera image (hf, file, simulated or dataset boxes)",
-)
+STAGE = Stage(name="detect2d", version="1", kind="map", config_type=Detect2DConfig, inputs=("ingest",),
+              schema=DETECTIONS_2D, run_frame=run_frame, setup=setup, uses=("classes", "dataset"),
+              shard_metadata=detector_metadata, external_inputs=external_inputs,
+              description="open-vocabulary 2D detections per camera image (hf, file, simulated or dataset boxes)")

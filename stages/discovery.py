@@ -26,13 +26,6 @@ def run_frame(ctx: FrameContext[DiscoveryConfig]) -> pa.Table:
     return discover_frame(frame.points(), frame.cameras, ctx.inputs["detect2d"], ctx.cfg)
 
 
-STAGE = Stage(
-    name="discovery",
-    version="2",
-    kind="map",
-    config_type=DiscoveryConfig,
-    inputs=("ingest", "detect2d"),
-    schema=PROPOSALS,
-    run_frame=run_frame,
-    description="class-agnostic 3D proposals from multi-scale frustum clustering (OP3Det-style)",
-)
+STAGE = Stage(name="discovery", version="2", kind="map", config_type=DiscoveryConfig, inputs=("ingest", "detect2d"),
+              schema=PROPOSALS, run_frame=run_frame,
+              description="class-agnostic 3D proposals from multi-scale frustum clustering (OP3Det-style)")

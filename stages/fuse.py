@@ -86,13 +86,6 @@ def fuse_frame(ctx: FrameContext[FuseConfig]) -> pa.Table:
     return LABELS_CODEC.encode(rows, frame_ids=frame.frame_id)
 
 
-STAGE = Stage(
-    name="fuse",
-    version="1",
-    kind="map",
-    config_type=FuseConfig,
-    inputs=("ingest", "gbs", "refine"),
-    schema=LABELS,
-    run_frame=fuse_frame,
-    description="class-agnostic NMS over GBS + local + global boxes -> the label pool",
-)
+STAGE = Stage(name="fuse", version="1", kind="map", config_type=FuseConfig, inputs=("ingest", "gbs", "refine"),
+              schema=LABELS, run_frame=fuse_frame,
+              description="class-agnostic NMS over GBS + local + global boxes -> the label pool")

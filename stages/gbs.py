@@ -34,13 +34,6 @@ def run_frame(ctx: FrameContext[GBSConfig]) -> pa.Table:
     return lift_frame(frame.points(), frame.cameras, ctx.inputs["detect2d"], ctx.cfg, lidar2ego=frame.lidar2ego)
 
 
-STAGE = Stage(
-    name="gbs",
-    version="2",
-    kind="map",
-    config_type=GBSConfig,
-    inputs=("ingest", "detect2d"),
-    schema=PROPOSALS,
-    run_frame=run_frame,
-    description="3D proposals from 2D detections and LiDAR geometry (Greedy Box Seeker)",
-)
+STAGE = Stage(name="gbs", version="2", kind="map", config_type=GBSConfig, inputs=("ingest", "detect2d"),
+              schema=PROPOSALS, run_frame=run_frame,
+              description="3D proposals from 2D detections and LiDAR geometry (Greedy Box Seeker)")

@@ -78,13 +78,6 @@ def run_frame(ctx: FrameContext[MatchConfig]) -> pa.Table:
     return pa.Table.from_pylist(rows, schema=MATCHES)
 
 
-STAGE = Stage(
-    name="match",
-    version="1",
-    kind="map",
-    config_type=MatchConfig,
-    inputs=("ingest", "detect2d", "gbs"),
-    schema=MATCHES,
-    run_frame=run_frame,
-    description="Hungarian matching of seen-class GT to 2D detections / GBS proposals",
-)
+STAGE = Stage(name="match", version="1", kind="map", config_type=MatchConfig, inputs=("ingest", "detect2d", "gbs"),
+              schema=MATCHES, run_frame=run_frame,
+              description="Hungarian matching of seen-class GT to 2D detections / GBS proposals")

@@ -35,15 +35,7 @@ def run_frame(ctx: FrameContext[PredictConfig]) -> pa.Table:
                         velocity=det.velocity)
 
 
-STAGE = Stage(
-    name="predict",
-    version="1",
-    kind="map",
-    config_type=PredictConfig,
-    inputs=("ingest", "student"),
-    schema=LABELS,
-    run_frame=run_frame,
-    setup=setup,
-    resources={"GPU": 1},  # torch: runs on GPU workers when the cluster has them, anywhere otherwise
-    description="student inference on every frame",
-)
+# torch: runs on GPU workers when the cluster has them, anywhere otherwise
+STAGE = Stage(name="predict", version="1", kind="map", config_type=PredictConfig, inputs=("ingest", "student"),
+              schema=LABELS, run_frame=run_frame, setup=setup, resources={"GPU": 1},
+              description="student inference on every frame")

@@ -39,15 +39,7 @@ def run_frame(ctx: FrameContext[TeacherHeatmapsConfig]) -> pa.Table:
     return pred.proposals.to_table(ctx.frame_id, cfg.min_score)
 
 
-STAGE = Stage(
-    name="teacher_heatmaps",
-    version="1",
-    kind="map",
-    config_type=TeacherHeatmapsConfig,
-    inputs=("ingest", "teacher"),
-    schema=HEATMAP_PROPOSALS,
-    run_frame=run_frame,
-    setup=setup,
-    resources={"GPU": 1},  # torch: runs on GPU workers when the cluster has them, anywhere otherwise
-    description="the frozen teacher's top-K heatmap proposals per frame (for HPD)",
-)
+# torch: runs on GPU workers when the cluster has them, anywhere otherwise
+STAGE = Stage(name="teacher_heatmaps", version="1", kind="map", config_type=TeacherHeatmapsConfig,
+              inputs=("ingest", "teacher"), schema=HEATMAP_PROPOSALS, run_frame=run_frame, setup=setup,
+              resources={"GPU": 1}, description="the frozen teacher's top-K heatmap proposals per frame (for HPD)")

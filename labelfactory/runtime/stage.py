@@ -35,8 +35,18 @@ SHARDED_KINDS: tuple[str, ...] = ("source", "map", "scene")
 C = TypeVar("C", bound=BaseModel)
 
 
+class _RunConfigView:
+    """``split``: the run's seen/unseen class split, from ``self.config``."""
+
+    config: Any
+
+    @property
+    def split(self):
+        return self.config.classes.split_obj()
+
+
 @dataclass
-class FrameContext(Generic[C]):
+class FrameContext(_RunConfigView, Generic[C]):
     """Everything a source or map stage may read for one frame.
 
     ``cfg``: the stage's own config section. ``config``: the whole run config (read-only).
@@ -54,13 +64,9 @@ class FrameContext(Generic[C]):
     artifacts: dict[str, Path]
     state: Any = None
 
-    @property
-    def split(self):
-        return self.config.classes.split_obj()
-
 
 @dataclass
-class SceneContext(Generic[C]):
+class SceneContext(_RunConfigView, Generic[C]):
     """Everything a scene stage may read for one scene: ``frames`` in time order (timestamp, then
     frame id), ``inputs`` each upstream sharded stage's rows of all those frames; the rest as in
     :class:`FrameContext`."""
@@ -73,13 +79,9 @@ class SceneContext(Generic[C]):
     artifacts: dict[str, Path]
     state: Any = None
 
-    @property
-    def split(self):
-        return self.config.classes.split_obj()
-
 
 @dataclass
-class FitContext(Generic[C]):
+class FitContext(_RunConfigView, Generic[C]):
     """Everything a fit stage may read.
 
     ``read(stage)`` yields ``(frame, table)`` per frame of an upstream map stage in shard order
@@ -96,10 +98,6 @@ class FitContext(Generic[C]):
     read: Callable[[str], Iterator[tuple[Frame, pa.Table]]]
     frames: Callable[[], Iterator[Frame]]
     progress: Callable[..., None] = lambda *a, **k: None
-
-    @property
-    def split(self):
-        return self.config.classes.split_obj()
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ from labelfactory.errors import PartialRunError, StageError
 from labelfactory.runtime.runner import Runner
 from labelfactory.stages import all_stages
 from labelfactory.store.shards import read_stage
+from tests.runtime.helpers import run_stages
 from tests.tables import tables_equal
 
 MAP_STAGES_FOR_TESTS = [n for n, s in all_stages().items() if s.sharded]
@@ -23,12 +24,7 @@ def _rows(run_dir, stage) -> pa.Table:
     return tbl.sort_by([(c, "ascending") for c in tbl.column_names if pa.types.is_string(tbl.schema.field(c).type)][:2])
 
 
-def _run(cfg, **kw):
-    runner = Runner(cfg)
-    try:
-        return {r.stage: r for r in runner.run(**kw)}
-    finally:
-        runner.close()
+_run = run_stages
 
 
 def test_ingest_then_everything_is_reused(make_config, tmp_path):

@@ -16,11 +16,11 @@ import pyarrow.compute as pc
 import pytest
 
 from labelfactory.errors import PartialRunError, StageError
-from labelfactory.runtime.runner import Runner
 from labelfactory.stages import PLUGIN_ENV, all_stages
 from labelfactory.store.manifest import read_records
 from labelfactory.store.run import scene_shard_name
 from labelfactory.store.shards import read_stage
+from tests.runtime.helpers import run_stages
 from tests.tables import tables_equal
 
 PLUGIN = "tests.runtime.scene_stages"
@@ -31,12 +31,7 @@ def _plugin(monkeypatch):
     monkeypatch.setenv(PLUGIN_ENV, PLUGIN)
 
 
-def _run(cfg, **kw):
-    runner = Runner(cfg)
-    try:
-        return {r.stage: r for r in runner.run(**kw)}
-    finally:
-        runner.close()
+_run = run_stages
 
 
 def _scenes(run_dir) -> dict[str, list[str]]:
