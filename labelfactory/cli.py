@@ -28,8 +28,10 @@ app = typer.Typer(
     context_settings={"help_option_names": ["-h", "--help"]},
     help="Offline pseudo-label factory for open-world 3D object detection.",
 )
-console = Console()
-err_console = Console(stderr=True)
+#: off a terminal (a pipe, a file, CI logs) tables and reports are not hard-wrapped at 80 columns.
+_PIPE_WIDTH = 400
+console = Console(width=None if sys.stdout.isatty() else _PIPE_WIDTH)
+err_console = Console(stderr=True, width=None if sys.stderr.isatty() else _PIPE_WIDTH)
 _STATE = {"debug": False}
 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="run config (TOML)", dir_okay=False)]
@@ -103,7 +105,46 @@ def run(
 ):
     """Run every missing or stale stage in dependency order (resumes partial runs)."""
     cfg = _load(config, set_, workers, scheduler, on_error)
-    _execute(_runner(cfg), config, until=until, force=force)
+    runner = _runner(cfg)
+    _execute(runner, config, until=until, force=force)
+    for line in _holdout_lines(runner):
+        err_console.print(f"warning: {line}", highlight=False, markup=False, soft_wrap=True)
+
+
+def _holdout_lines(runner, plans=None) -> list[str]:
+    """The holdout's warnings over the run's scenes (none while the source stage is not fresh)."""
+    from labelfactory.config import holdout_warnings
+
+    plans = plans if plans is not None else runner.plan([runner.dag.source])
+    if not plans.get(runner.dag.source) or not all(p.fresh for p in plans[runner.dag.source]):
+        return []
+    return holdout_warnings(runner.config.holdout, sorted(runner.planner.scenes(plans)))
+
+
+def _dataset_pending(cfg) -> str | None:
+    """Why planning would have to write the dataset first (a synthetic one not generated yet), or None."""
+    from labelfactory.data.synthetic_tables import SyntheticConfig
+
+    root = Path(cfg.dataset.root)
+    if isinstance(cfg.dataset, SyntheticConfig) and not any(root.glob("v1.0-*")):
+        return (f"dataset.root {root} holds no dataset yet (kind synthetic: `labelfactory run` generates it); "
+                "nothing was planned or written")
+    return None
+
+
+def _failure_lines(store, stages, per_stage: int = 3) -> list[str]:
+    """Why frames or shards failed: up to ``per_stage`` of each stage, then where the rest are."""
+    out = []
+    for name in stages:
+        items = [(f"shard {f['shard']}", f["error"], f["message"]) for f in store.shard_failures(name)]
+        items += [(f"frame {f.get('frame_id', '')}", f.get("error", ""), f.get("message", ""))
+                  for rec in store.records(name).values() for f in rec.failed if f.get("error") != "UpstreamFailed"]
+        out += [f"{name} {where}: {err}: {msg}" for where, err, msg in items[:per_stage]]
+        if len(items) > per_stage:
+            out.append(f"{name}: {len(items) - per_stage} more")
+    if out:
+        out.append(f"all failures: {store.root / '_failures.parquet'}")
+    return out
 
 
 class _Terminated(BaseException):
@@ -152,6 +193,10 @@ def status(config: ConfigOpt = None, set_: SetOpt = None):
 
     cfg = _load(config, set_)
     runner = _runner(cfg)
+    pending = _dataset_pending(cfg)
+    if pending:
+        console.print(f"run {cfg.run.dir}: {pending}", highlight=False, markup=False, soft_wrap=True)
+        return
     plans = runner.plan()
     table = Table(title=f"run {cfg.run.dir}")
     for col in ("stage", "done", "total", "stale", "failed", "why stale"):
@@ -162,6 +207,10 @@ def status(config: ConfigOpt = None, set_: SetOpt = None):
         reasons = sorted({p.reason for p in ps if not p.fresh})
         table.add_row(name, str(done), str(len(ps)), str(len(ps) - done), str(failed), ", ".join(reasons))
     console.print(table)
+    for line in _failure_lines(runner.store, plans):
+        console.print(f"failed: {line}", highlight=False, markup=False, soft_wrap=True)
+    for line in _holdout_lines(runner, plans):
+        console.print(f"warning: {line}", highlight=False, markup=False, soft_wrap=True)
     stopped = runner.store.interrupted()
     if stopped:
         import datetime as dt
@@ -206,10 +255,11 @@ def synth(
 @app.command("config")
 @handle_errors
 def show_config(config: ConfigOpt = None, set_: SetOpt = None):
-    """Print the effective configuration (defaults when no file is given) as TOML."""
-    from labelfactory.config import config_toml
+    """Print the effective configuration (defaults when no file is given) as TOML: every key, unset
+    ones commented out, each with its description."""
+    from labelfactory.config_reference import config_reference
 
-    typer.echo(config_toml(_load(config, set_)))
+    typer.echo(config_reference(_load(config, set_)))
 
 
 report_app = typer.Typer(no_args_is_help=True, help="Quality reports (Markdown + JSON + PNG) of a run's labels.")

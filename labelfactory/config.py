@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationError, create_model
+from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationError, create_model, model_validator
 
 from labelfactory.classes import Split, get_split
 from labelfactory.errors import ConfigError
@@ -40,20 +40,36 @@ class Section(BaseModel):
 class RunSection(Section):
     """Where and how a run executes. Not part of any cache key except through shard layout."""
 
-    name: str = "demo"
-    dir: str = "runs/demo"
+    #: the run's name (shown by status and reports; names the default run directory).
+    name: str = "default"
+    #: run directory; default ``runs/<name>``.
+    dir: str | None = None
+    #: frames per shard of the frame-sharded stages.
     shard_size: int = 8
+    #: local dask workers (1 = serial, in this process).
     workers: int = 1
+    #: address of an existing dask scheduler, tcp://HOST:PORT (empty = local).
     scheduler: str = ""
+    #: attempts per shard task on a cluster before it counts as failed.
     retries: int = 1
+    #: "fail": stop at the first failing frame; "skip": record it in _failures.parquet and go on.
     on_error: Literal["fail", "skip"] = "fail"
+
+    @model_validator(mode="after")
+    def _default_dir(self):
+        if self.dir is None:
+            self.dir = f"runs/{self.name}"
+        return self
 
 
 class ClassesSection(Section):
     """Seen/unseen split: a named one (``novel4``, ``novel7``) or explicit lists."""
 
+    #: a named split: "novel4" (unseen truck, bus, motorcycle, traffic_cone) or "novel7".
     split: str = "novel4"
+    #: seen classes (override split; alone: every other class is unseen).
     seen: list[str] | None = None
+    #: unseen classes (override split; alone: every other class is seen).
     unseen: list[str] | None = None
 
     def split_obj(self) -> Split:

@@ -50,7 +50,9 @@ class FileConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
+    #: the detections file or folder (see the module docstring for each format's layout).
     path: str | None = None
+    #: "coco" (results JSON + image_map), "parquet" (detections_2d shards) or "sam3" (metadata/CAM_*.json).
     format: Literal["coco", "parquet", "sam3"] = "parquet"
     #: JSON ``{image file name: {"frame_id": ..., "camera": ...}}`` (coco; single-frame sam3).
     image_map: str | None = None
