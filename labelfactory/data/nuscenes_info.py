@@ -14,13 +14,17 @@ holds everything in the lidar frame:
 * ``cam_instances[CAM]``: projected 2D boxes ``bbox = (x1, y1, x2, y2)`` with ``bbox_label``.
 
 Relative file names resolve against the .pkl's folder, then against ``samples/<channel>/``
-under it (mmdetection3d's default data prefix). The .pkl is read with :mod:`pickle`, which can
-run code: only point this adapter at info files you trust.
+under it (mmdetection3d's default data prefix).
+
+The .pkl is a Python pickle (mmdetection3d stores its infos so), and a plain ``pickle.load`` can
+run code. It is read by :func:`labelfactory.data.safe_pickle.load_data_pickle`, which builds only
+builtin containers/scalars and numpy arrays/scalars and refuses any other class with an error
+naming it, before anything of the file is called; the parsed info is cached per process (by
+path, size, mtime and inode), so the driver reads it once per run and each worker process once.
 """
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 from typing import Literal
 
@@ -29,6 +33,7 @@ import numpy as np
 from labelfactory.data.adapters import AdapterKind, DatasetConfig
 from labelfactory.data.checks import check_lidar_file, check_unique, fingerprint_of, read_image_size, select_cameras
 from labelfactory.data.nuscenes import NUSCENES_CAMERAS, NUSCENES_CATEGORIES
+from labelfactory.data.safe_pickle import load_data_pickle
 from labelfactory.data.frame import Camera, Frame, GTBoxes
 from labelfactory.errors import DataError, UnknownClassError
 from labelfactory.geometry.boxes import normalize_yaw
@@ -62,12 +67,7 @@ class NuScenesInfoAdapter:
         return (type(self), self._args)
 
     def _read(self) -> tuple[list[dict], dict[int, str | None]]:
-        try:
-            with open(self.info_path, "rb") as fh:
-                info = pickle.load(fh)
-        except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as exc:
-            raise DataError(f"info file unreadable: {exc}", where=self.info_path,
-                            fix="re-create or re-copy the .pkl") from None
+        info = load_data_pickle(self.info_path, "info file")
         if not isinstance(info, dict) or not isinstance(info.get("data_list"), list) or "metainfo" not in info:
             raise DataError("not an mmdetection3d v2 info file (needs 'metainfo' and 'data_list')", where=self.info_path,
                             fix="convert old infos with mmdetection3d tools/dataset_converters/update_infos_to_v2.py")

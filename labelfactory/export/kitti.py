@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from labelfactory.boxes import Boxes
-from labelfactory.data.frame import Camera
+from labelfactory.data.frame import Camera, Frame
 from labelfactory.data.kitti import KITTI_CAMERA
 from labelfactory.eval.kitti import KittiFiles, kitti_files
 from labelfactory.eval.kitti_labels import KittiLabels, boxes_to_kitti, kitti_label_lines, parse_kitti_labels
@@ -67,6 +67,18 @@ def _calib_text(camera: Camera) -> str:
     return "\n".join(lines) + "\n"
 
 
+def frame_labels(files: KittiFiles | None, frame: Frame, rows: Boxes) -> tuple[KittiLabels, np.ndarray, Camera, np.ndarray]:
+    """``rows`` of ``frame`` as KITTI labels (see the module docstring), the (N,) mask of the rows in
+    the image, the camera and the LiDAR -> label frame transform (4, 4). ``files``: the KITTI files
+    of a KITTI run, else None. The frame must have a camera."""
+    camera = frame.camera(KITTI_CAMERA) if files else frame.cameras[0]
+    lidar2rect = files.lidar2rect(frame.frame_id) if files else camera.lidar2cam
+    labels, visible = boxes_to_kitti(rows.boxes, rows.classes.astype(str), camera, lidar2rect, rows.scores)
+    if files:
+        labels, visible = _annotated_fields(labels, visible, rows, files.label_lines(frame.frame_id), frame.frame_id)
+    return labels, visible, camera, lidar2rect
+
+
 def write(pool: Pool, out_dir: Path) -> list[Path]:
     files: KittiFiles | None = kitti_files(pool.config)
     (out_dir / "label_2").mkdir(parents=True, exist_ok=True)
@@ -77,11 +89,7 @@ def write(pool: Pool, out_dir: Path) -> list[Path]:
             pool.leave_out("frame has no camera", len(b))
             continue
         fid = frame.frame_id
-        camera = frame.camera(KITTI_CAMERA) if files else frame.cameras[0]
-        lidar2rect = files.lidar2rect(fid) if files else camera.lidar2cam
-        labels, visible = boxes_to_kitti(b.boxes, b.classes.astype(str), camera, lidar2rect, b.scores)
-        if files:
-            labels, visible = _annotated_fields(labels, visible, b, files.label_lines(fid), fid)
+        labels, visible, camera, _ = frame_labels(files, frame, b)
         pool.leave_out("outside the camera image", int(np.sum(~visible)))
         label_path, calib_path = out_dir / "label_2" / f"{fid}.txt", out_dir / "calib" / f"{fid}.txt"
         text = "\n".join(kitti_label_lines(labels.select(visible), DECIMALS, SCORE_DECIMALS))

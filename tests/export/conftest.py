@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from labelfactory.boxes import Boxes, object_array
 from labelfactory.schemas.codecs import GT_CODEC, LABELS_CODEC
+
+KITTI = Path(__file__).resolve().parents[1] / "fixtures" / "real" / "kitti"
 
 
 def hand_pool(frames_tbl):
@@ -51,6 +55,13 @@ def tiny_run(tiny_dataset, tmp_path_factory):
     """(config, ingest table, hand-made pool) of a run of the tiny dataset through ``gbs``."""
     return run_until(tmp_path_factory.mktemp("export_run"), "gbs", "run.shard_size=4", 'dataset.kind="nuscenes"',
                      f'dataset.root="{tiny_dataset}"', 'dataset.version="v1.0-synthetic"')
+
+
+@pytest.fixture(scope="module")
+def kitti_run(tmp_path_factory):
+    """The two real KITTI frames through ingest, and a hand-made pool over them."""
+    return run_until(tmp_path_factory.mktemp("kitti_export_run"), "ingest", 'dataset.kind="kitti"',
+                     f'dataset.root="{KITTI}"')
 
 
 @pytest.fixture

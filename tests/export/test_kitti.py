@@ -5,26 +5,15 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
-import pytest
 
 from labelfactory.data.kitti import read_calib
 from labelfactory.eval.kitti_labels import parse_kitti_labels, read_kitti_labels
 from labelfactory.export.kitti import write
 from labelfactory.export.pool import pool_of_tables
 
-from .conftest import run_until, same_yaw
-
-KITTI = Path(__file__).resolve().parents[1] / "fixtures" / "real" / "kitti"
-
-
-@pytest.fixture(scope="module")
-def kitti_run(tmp_path_factory):
-    """The two real KITTI frames through ingest, and a hand-made pool over them."""
-    return run_until(tmp_path_factory.mktemp("kitti_export_run"), "ingest", 'dataset.kind="kitti"',
-                     f'dataset.root="{KITTI}"')
+from .conftest import KITTI, same_yaw
 
 
 def test_seen_gt_round_trips_to_the_original_label_lines(kitti_run, tmp_path):
