@@ -22,6 +22,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from labelfactory.errors import StageError
+from labelfactory.progress import LineProgress
 from labelfactory.models.batch import Batch
 from labelfactory.models.checkpoint import Model, build_model, load_latest_checkpoint, save_checkpoint
 from labelfactory.models.config import TrainConfig
@@ -89,10 +90,24 @@ def clip_groups(model) -> list[list[torch.nn.Parameter]]:
     return groups() if groups is not None else [list(model.parameters())]
 
 
+class _LineBar:
+    """The rich bar's ``update`` on :class:`~labelfactory.progress.LineProgress` (off a terminal)."""
+
+    def __init__(self, lines: LineProgress):
+        self.lines = lines
+
+    def update(self, task, advance: int = 1, losses: str | None = None) -> None:
+        self.lines.update(advance, losses)
+
+
 @contextmanager
 def _progress_bar(enabled: bool, total: int, done: int, name: str):
+    """A rich bar on a terminal, steady progress lines elsewhere; nothing when not ``enabled``."""
     if not enabled:
         yield None, None
+        return
+    if not sys.stderr.isatty():
+        yield _LineBar(LineProgress(name, total, done)), None
         return
     console = Console(stderr=True)
     with Progress(
@@ -116,7 +131,8 @@ def train(
 
     ``batches``: a sequence of batches (visited in a seeded order) or ``step -> Batch``. ``work_dir``:
     where checkpoints go every ``cfg.checkpoint_every`` steps and at the end (None = no checkpoints).
-    ``progress``: show a rich bar with the losses. ``on_step(step, parts)`` is called after every step.
+    ``progress``: show the losses (a rich bar on a terminal, a line every few seconds elsewhere).
+    ``on_step(step, parts)`` is called after every step.
     ``stop_after``: stop after this many completed steps (a deliberate interruption, for tests and
     time-boxed runs); the schedule still spans ``cfg.steps``. The model is left in eval mode.
     """
@@ -131,6 +147,9 @@ def train(
             optimizer.load_state_dict(ckpt["optimizer"])
             torch.set_rng_state(ckpt["torch_rng"])
             start = resumed = int(ckpt["step"])
+            if progress:
+                name = getattr(model, "kind", "model")
+                print(f"[{name}] resumed from step {resumed} of {cfg.steps}", file=sys.stderr, flush=True)
     if resumed is None:
         torch.manual_seed(cfg.seed)
     end = cfg.steps if stop_after is None else min(cfg.steps, stop_after)
@@ -175,11 +194,11 @@ def fit_items(
     ``items`` (``build(item)`` makes an item's sample; ``frames_per_batch`` items per step,
     :class:`~labelfactory.models.schedule.FrameBatches` seeded by ``train_cfg.seed``) for ``epochs``
     passes, at most ``train_cfg.steps`` steps (:func:`~labelfactory.models.schedule.training_schedule`),
-    resumable from ``work_dir``, where the losses are logged too. A progress bar when stderr is a
-    terminal. Returns the model, the schedule it ran and the loss log."""
+    resumable from ``work_dir``, where the losses are logged too, with progress on stderr (a bar on a
+    terminal, steady lines elsewhere). Returns the model, the schedule it ran and the loss log."""
     batches = FrameBatches(items, build, frames_per_batch, train_cfg.seed)
     schedule = training_schedule(train_cfg, epochs, batches.batches_per_epoch)
     model = build_model(model_cfg, seed=seed)
     log = HistoryLog(work_dir)
-    train(model, batches, schedule, work_dir=work_dir, progress=sys.stderr.isatty(), on_step=log)
+    train(model, batches, schedule, work_dir=work_dir, progress=True, on_step=log)
     return model, schedule, log

@@ -126,3 +126,15 @@ def test_schedule_and_batch_order():
     assert sorted(epoch0) == items  # each epoch visits every batch once
     assert epoch0 == [batch_for_step(items, s, seed=3) for s in range(5)]
     assert batch_for_step(lambda step: step * 2, 4, seed=0) == 8
+
+
+def test_off_a_terminal_training_prints_steady_progress_lines_and_says_it_resumed(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("LABELFACTORY_PROGRESS_S", "0")  # a line per step (the interval is 30 s by default)
+    batches = student_batches()
+    train(build_model(STUDENT, 0), batches, STEPS, work_dir=tmp_path, stop_after=3, progress=True)
+    first = capsys.readouterr().err
+    assert "[student] step 1/6" in first and "[student] step 3/6" in first and "loss=" in first and "eta" in first
+    train(build_model(STUDENT, 0), batches, STEPS, work_dir=tmp_path, progress=True)
+    second = capsys.readouterr().err
+    assert "[student] resumed from step 3 of 6" in second
+    assert "[student] step 6/6 (100%)" in second
