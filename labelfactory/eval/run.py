@@ -65,12 +65,20 @@ def eval_tables(frames_tbl: pa.Table, pred: pa.Table, frames: list[str] | None =
     return evaluate(gt_boxes, pred_boxes)
 
 
+def _copies_note(copies: int, sources: tuple[str, ...], split) -> str:
+    """The line that says which rows were not scored and what AP_seen then means."""
+    return (f"Not scored: {copies} rows of source {', '.join(sources)} (copies of the seen-class GT). The seen "
+            f"classes ({', '.join(split.seen)}) thus have no scored boxes here: their AP, AP_seen and mAP say "
+            "nothing about this stage; AP_unseen scores its pseudo labels.")
+
+
 def eval_stage(config, stage: str, out_dir: Path | None = None, frames: list[str] | None = None,
                exclude_sources: tuple[str, ...] = ("gt",)) -> tuple[DetectionMetrics, dict[str, Path]]:
     """Evaluate ``stage`` of a run; writes ``metrics.json`` and ``metrics.md`` into ``out_dir``."""
     store = RunStore(config.run.dir)
     frames_tbl = store.read_table("ingest")
     pred = store.read_table(stage)
+    rows = pred.num_rows
     if "source" in pred.column_names and exclude_sources:
         pred = pred.filter(pc.invert(pc.is_in(pred["source"], pa.array(list(exclude_sources)))))
     metrics = eval_tables(frames_tbl, pred, frames)
@@ -78,6 +86,8 @@ def eval_stage(config, stage: str, out_dir: Path | None = None, frames: list[str
     out_dir = Path(out_dir or store.reports_dir(f"eval_{stage}"))
     out_dir.mkdir(parents=True, exist_ok=True)
     md = f"# nuScenes detection metrics: {stage}\n\n{summary_table(metrics, split)}\n\n{per_class_table(metrics, split)}\n"
+    if rows > pred.num_rows:
+        md = md.replace("\n\n", f"\n\n{_copies_note(rows - pred.num_rows, exclude_sources, split)}\n\n", 1)
     kitti = eval_kitti_run(config, frames_tbl, pred, frames)
     if kitti is not None:
         md += f"\n# KITTI AP_R40 (3D and BEV): {stage}\n\n{kitti_table(kitti)}\n"

@@ -39,6 +39,25 @@ def detector_name(run_dir: Path) -> str:
     return ", ".join(names) if names else "not stated"
 
 
+def pseudo_labels_only(labels: pa.Table, gt: pa.Table, split) -> tuple[pa.Table, pa.Table, str]:
+    """A label pool scored for what it adds: when ``labels`` hold copies of the seen GT
+    (``source == "gt"``), those rows and the seen-class GT are left out, so the scores are the
+    pseudo labels' against the unseen-class GT (never "proposals 0, AP 0" rows for the copied
+    classes dragging the ``all`` group). Returns ``(labels, gt, note)``; the note ("" when
+    nothing was left out) says what was left out and why."""
+    if "source" not in labels.column_names:
+        return labels, gt, ""
+    is_copy = pc.equal(labels["source"], "gt")
+    copies = pc.sum(is_copy).as_py() or 0
+    if not copies:
+        return labels, gt, ""
+    unseen = pa.array(list(split.unseen), pa.string())
+    gt = gt.filter(pc.is_in(gt["class_name"], value_set=unseen))
+    note = (f"{copies} rows are copies of the seen-class GT ({', '.join(split.seen)}): left out with the "
+            f"seen-class GT; scored: the pseudo labels against the unseen-class GT ({', '.join(split.unseen)})")
+    return labels.filter(pc.invert(is_copy)), gt, note
+
+
 def report_stage(config, stage: str, out_dir: Path | None = None, title: str | None = None,
                  frames: list[str] | None = None, embed_frames: int = 2) -> dict[str, Path]:
     """Proposal-quality report of ``stage`` (gbs, discovery, fuse, refine, ...) against full GT."""
@@ -47,15 +66,16 @@ def report_stage(config, stage: str, out_dir: Path | None = None, title: str | N
 
     run_dir = Path(config.run.dir)
     frames_tbl = _stage_table(run_dir, "ingest")
-    labels = _stage_table(run_dir, stage)
-    if "source" in labels.column_names and stage in ("fuse",):
-        labels = labels.filter(pc.not_equal(labels["source"], "gt"))  # score pseudo labels, not the GT copy
+    split = config.classes.split_obj()
+    labels, gt, copies_note = pseudo_labels_only(_stage_table(run_dir, stage), gt_table(frames_tbl), split)
     frame_ids = frames or frames_tbl.column("frame_id").to_pylist()
     detector = detector_name(run_dir)
-    notes = [f"stage: {stage}", f"run: {run_dir}", f"split: {config.classes.split}"]
+    notes = [f"stage: {stage}", f"run: {run_dir}", f"split: {split.name}"]
+    if copies_note:
+        notes.append(copies_note)
     if "simulated" in detector:
         notes.append("2D detections: SIMULATED (projected GT with a noise model, not a real detector)")
-    report = proposal_report(gt_table(frames_tbl), labels, config.classes.split_obj(), frames=frame_ids,
+    report = proposal_report(gt, labels, split, frames=frame_ids,
                              class_range=dict(CVPR_2019_CLASS_RANGE), detector=detector)
     out_dir = Path(out_dir or RunStore(run_dir).reports_dir(stage))
     rows = {r["frame_id"]: r for r in frames_tbl.to_pylist()}

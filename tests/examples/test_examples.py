@@ -44,18 +44,37 @@ def test_kitti_coco_detections_are_what_the_tool_makes(tmp_path):
     assert len(coco["annotations"]) == labelled == 24
 
 
+@pytest.fixture(scope="module")
+def example_runs(tmp_path_factory):
+    """name -> config of that example run through fuse (run once per module, on demand)."""
+    done: dict[str, object] = {}
+
+    def run(name: str):
+        if name not in done:
+            cfg = load_config(EXAMPLES / f"{name}.toml", [f'run.dir="{tmp_path_factory.mktemp(name) / "run"}"'])
+            runner = Runner(cfg)
+            try:
+                runner.run(until="fuse")
+            finally:
+                runner.close()
+            done[name] = cfg
+        return done[name]
+
+    return run
+
+
+@pytest.fixture(autouse=True)
+def _repo_cwd(monkeypatch):
+    monkeypatch.chdir(REPO)  # the configs' relative paths resolve against the repo root
+
+
 @pytest.mark.parametrize("name, unseen", [("kitti", {"bicycle"}), ("nuscenes", None)])
-def test_example_runs_through_fuse(name, unseen, tmp_path, monkeypatch):
-    monkeypatch.chdir(REPO)
-    cfg = load_config(EXAMPLES / f"{name}.toml", [f'run.dir="{tmp_path / name}"'])
+def test_example_runs_through_fuse(name, unseen, example_runs):
+    cfg = example_runs(name)
     runner = Runner(cfg)
-    try:
-        runner.run(until="fuse")
-    finally:
-        runner.close()
-    store = RunStore(cfg.run.dir)
     assert all(p.fresh for ps in runner.plan(["ingest", "detect2d", "gbs", "match", "teacher", "refine", "fuse"]).values()
                for p in ps)
+    store = RunStore(cfg.run.dir)
     det = store.read_table("detect2d")
     fmt = cfg.detect2d.file.format
     assert det.num_rows > 0 and set(det.column("detector").to_pylist()) == {f"file:{fmt}"}
@@ -69,3 +88,26 @@ def test_example_runs_through_fuse(name, unseen, tmp_path, monkeypatch):
     assert pseudo <= set(split.unseen) and pseudo
     if unseen is not None:
         assert pseudo == unseen
+
+
+def test_report_proposals_of_the_pool_leaves_the_seen_gt_copies_out_and_says_so(example_runs, tmp_path):
+    from labelfactory.report.run import report_stage
+
+    cfg = example_runs("kitti")
+    report = json.loads(report_stage(cfg, "fuse", tmp_path)["json"].read_text())
+    copies = sum(s == "gt" for s in RunStore(cfg.run.dir).read_table("fuse").column("source").to_pylist())
+    assert copies == 18
+    assert any(f"{copies} rows are copies of the seen-class GT" in n for n in report["notes"])
+    groups = report["groups"]
+    assert groups["seen"]["num_gt"] == 0 and groups["seen"]["ap"] is None, "no 'proposals 0, AP 0' seen rows"
+    assert groups["all"]["classes"] == groups["unseen"]["classes"] == ["bicycle"]
+    assert groups["all"]["ap"] == groups["unseen"]["ap"] > 0
+
+
+def test_eval_of_the_pool_names_the_unscored_gt_copies(example_runs, tmp_path):
+    from labelfactory.eval.run import eval_stage
+
+    _, paths = eval_stage(example_runs("kitti"), "fuse", tmp_path)
+    text = paths["markdown"].read_text()
+    assert "Not scored: 18 rows of source gt (copies of the seen-class GT)" in text
+    assert "AP_unseen scores its pseudo labels" in text
