@@ -156,10 +156,11 @@ def gbs_loop_rows(run_dir: Path, args) -> list[Row]:
 
     from labelfactory.data.rows import frame_from_row
     from labelfactory.lifting import GBSConfig
-    from labelfactory.store.shards import read_stage
+    from labelfactory.store.run import RunStore
 
-    frames = [frame_from_row(r) for r in read_stage(run_dir / "ingest").to_pylist()[: args.gbs_frames]]
-    dets = read_stage(run_dir / "detect2d")
+    store = RunStore(run_dir)
+    frames = [frame_from_row(r) for r in store.read_table("ingest").to_pylist()[: args.gbs_frames]]
+    dets = store.read_table("detect2d")
     cfg = GBSConfig(preset="fnp", nms_2d_iou=1.0)
     work = [(f.points(), f.cameras, dets.filter(pc.equal(dets["frame_id"], f.frame_id))) for f in frames]
     n = sum(d.num_rows for *_, d in work)

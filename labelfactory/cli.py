@@ -143,7 +143,7 @@ def _failure_lines(store, stages, per_stage: int = 3) -> list[str]:
         if len(items) > per_stage:
             out.append(f"{name}: {len(items) - per_stage} more")
     if out:
-        out.append(f"all failures: {store.root / '_failures.parquet'}")
+        out.append(f"all failures: {store.failures_path}")
     return out
 
 

@@ -30,7 +30,7 @@ def finished(runner, seconds: float, config_path=None) -> list[str]:
         lines.append("    by source: " + ", ".join(f"{k} {v}" for k, v in by_source.items()))
         lines.append("    by class:  " + ", ".join(f"{k} {v}" for k, v in by_class.items()))
     failed = sum(store.failed_frames(n) for n in runner.stages)
-    lines.append(f"  failures: {failed} frame(s), see {store.root / '_failures.parquet'}" if failed else "  failures: none")
+    lines.append(f"  failures: {failed} frame(s), see {store.failures_path}" if failed else "  failures: none")
     c = _config_arg(config_path)
     nxt = [f"labelfactory status{c}"]
     if pool is not None:

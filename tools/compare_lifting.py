@@ -94,10 +94,11 @@ def score(args: argparse.Namespace, run_dir: Path, method: str):
     from labelfactory.eval.constants import CVPR_2019_CLASS_RANGE
     from labelfactory.report import proposal_report
     from labelfactory.report.run import detector_name
-    from labelfactory.store.shards import read_stage
+    from labelfactory.store.run import RunStore
 
-    frames = read_stage(run_dir / "ingest")
-    proposals = read_stage(run_dir / stage_of(method))
+    store = RunStore(run_dir)
+    frames = store.read_table("ingest")
+    proposals = store.read_table(stage_of(method))
     return proposal_report(gt_table(frames), proposals, get_split(args.split),
                            frames=frames.column("frame_id").to_pylist(),
                            class_range=dict(CVPR_2019_CLASS_RANGE), detector=detector_name(run_dir))

@@ -152,13 +152,17 @@ def fit_digest(artifact: Path, subs: list[tuple[str, str]]) -> str:
 def stage_digests(cfg) -> dict[str, dict[str, str]]:
     """``{stage: {"version", "digest"}}`` for every registered stage of a finished fixed run."""
     from labelfactory.stages import all_stages
+    from labelfactory.store.run import RunStore
 
     run_dir = Path(cfg.run.dir)
     subs = [(str(Path(cfg.dataset.root).resolve()), "<dataset>"), (str(Path(cfg.dataset.root)), "<dataset>"),
             (str(run_dir.resolve()), "<run>"), (str(run_dir), "<run>")]
     out = {}
     for name, stage in all_stages().items():
-        digest = fit_digest(run_dir / name / "artifact", subs) if stage.kind == "fit" else map_digest(run_dir / name, subs)
+        if stage.kind == "fit":
+            digest = fit_digest(RunStore(run_dir).artifact_dir(name), subs)
+        else:
+            digest = map_digest(run_dir / name, subs)
         out[name] = {"version": stage.version, "digest": digest}
     return out
 

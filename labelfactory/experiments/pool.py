@@ -140,7 +140,7 @@ def rectify_all_classes(run_dir: Path, frames_tbl: pa.Table, gbs: pa.Table, fram
     from labelfactory.models.checkpoint import load_artifact
     from labelfactory.stages.refine import RefineConfig, local_rows, teacher_pass
 
-    teacher = load_artifact({"teacher": run_dir / "teacher" / "artifact"}, "teacher", "teacher")
+    teacher = load_artifact({"teacher": RunStore(run_dir).artifact_dir("teacher")}, "teacher", "teacher")
     spec = InputSpec.for_teacher(teacher.cfg)
     wanted = pa.array(frames)
     rows = frames_tbl.filter(pc.is_in(frames_tbl["frame_id"], wanted)).to_pylist()

@@ -114,13 +114,13 @@ class Runner:
                     raise StageError(f"stage {name}: {len(result.failed_shards)} shard(s) failed; first: {first['message']}",
                                      where=f"{name}/{first['shard']}",
                                      fix=(first["fix"] + "; " if first["fix"] else "")
-                                     + "all failures are listed in _failures.parquet of the run directory")
+                                     + f"all failures are listed in {self.store.failures_path}")
                 self.store.mark_success(name)
             self.store.clear_interrupted()
         failed = sum(self.failed_frames(r.stage) for r in results)
         if failed:
             raise PartialRunError(f"{failed} frame(s) failed and were skipped; the rest completed",
-                                  where=self.store.root / "_failures.parquet",
+                                  where=self.store.failures_path,
                                   fix="fix the inputs named there and rerun: only affected shards are recomputed")
         return results
 

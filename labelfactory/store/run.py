@@ -178,6 +178,11 @@ class RunStore:
         with _storage_errors(self.root / "config.toml"):
             write_bytes_atomic(self.root / "config.toml", text.encode())
 
+    @property
+    def failures_path(self) -> Path:
+        """``_failures.parquet``: every failed frame and shard of the run."""
+        return self.root / FAILURES_FILE
+
     def reports_dir(self, name: str) -> Path:
         return self.root / REPORTS / name
 
@@ -418,7 +423,7 @@ class RunStore:
                 rows += [{"stage": name, "shard": rec.shard, "frame_id": f.get("frame_id", ""), "error": f.get("error", ""),
                           "message": f.get("message", ""), "time": iso(rec.created)} for f in rec.failed]
             rows += [{**f, "stage": name, "time": iso(f["time"])} for f in self.shard_failures(name)]
-        path = self.root / FAILURES_FILE
+        path = self.failures_path
         if not rows:
             path.unlink(missing_ok=True)
             return
