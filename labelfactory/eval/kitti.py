@@ -231,7 +231,7 @@ class KittiFiles:
             return path.read_text().splitlines()
         except FileNotFoundError:
             raise DataError("label file not found", where=path,
-                            fix="KITTI scoring needs the label_2/ files of the evaluated frames") from None
+                            fix="copy label_2/ completely: KITTI scoring and the GT rows of a KITTI export read it") from None
 
     def labels(self, frame_id: str) -> KittiLabels:
         return parse_kitti_labels("\n".join(self.label_lines(frame_id)), where=str(self.label_path(frame_id)))

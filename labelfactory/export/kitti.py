@@ -74,7 +74,7 @@ def frame_labels(files: KittiFiles | None, frame: Frame, rows: Boxes) -> tuple[K
     camera = frame.camera(KITTI_CAMERA) if files else frame.cameras[0]
     lidar2rect = files.lidar2rect(frame.frame_id) if files else camera.lidar2cam
     labels, visible = boxes_to_kitti(rows.boxes, rows.classes.astype(str), camera, lidar2rect, rows.scores)
-    if files:
+    if files and np.any(rows.sources == "gt"):  # unlabelled KITTI data (no label_2/) has no GT rows
         labels, visible = _annotated_fields(labels, visible, rows, files.label_lines(frame.frame_id), frame.frame_id)
     return labels, visible, camera, lidar2rect
 

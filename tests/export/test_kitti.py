@@ -7,8 +7,10 @@ import json
 import math
 
 import numpy as np
+import pytest
 
 from labelfactory.data.kitti import read_calib
+from labelfactory.errors import DataError
 from labelfactory.eval.kitti_labels import parse_kitti_labels, read_kitti_labels
 from labelfactory.export.kitti import write
 from labelfactory.export.pool import pool_of_tables
@@ -82,3 +84,25 @@ def test_other_datasets_use_the_first_camera_and_write_its_calibration(pool, tmp
         assert not any(math.isnan(s) for s in labels.score)
     written = sum(len(parse_kitti_labels((tmp_path / "label_2" / f"{f.frame_id}.txt").read_text())) for f in pool.frames)
     assert written + sum(pool.left_out.values()) == pool.num_rows
+
+
+def test_unlabelled_kitti_data_exports_without_label_files(kitti_run, tmp_path):
+    import shutil
+
+    from labelfactory.data.adapters import DatasetConfig
+
+    cfg, frames_tbl, table = kitti_run
+    root = tmp_path / "unlabelled" / "training"
+    for sub in ("velodyne", "image_2", "calib"):
+        shutil.copytree(KITTI / "training" / sub, root / sub)
+    cfg = cfg.model_copy(update={"dataset": DatasetConfig(kind="kitti", root=str(root.parent))})
+    pseudo = table.filter(np.array(table.column("source").to_pylist()) != "gt")
+    pool = pool_of_tables(cfg, "predict", cfg.run.dir, frames_tbl, pseudo)
+    (tmp_path / "out").mkdir()
+    write(pool, tmp_path / "out")
+    written = sum(len(parse_kitti_labels((tmp_path / "out" / "label_2" / f"{f.frame_id}.txt").read_text()))
+                  for f in pool.frames)
+    assert written == pool.num_rows > 0
+    gt = pool_of_tables(cfg, "fuse", cfg.run.dir, frames_tbl, table)
+    with pytest.raises(DataError, match="label file not found"):
+        write(gt, tmp_path / "out")
