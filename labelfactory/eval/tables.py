@@ -36,10 +36,15 @@ def _fmt(value: float, scale: float = 1.0, digits: int = 3) -> str:
     return "n/a" if value is None or math.isnan(value) else f"{value * scale:.{digits}f}"
 
 
-def _markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(header))) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A Markdown table: first column left-aligned, the rest right-aligned; a ``|`` inside a cell
+    is escaped (``\\|``), so a cell such as ``|dl| m`` stays one cell."""
+
+    def line(cells: Sequence[str]) -> str:
+        return "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"
+
+    out = [line(header), "|" + "|".join("---" if i == 0 else "---:" for i in range(len(header))) + "|"]
+    return "\n".join(out + [line(r) for r in rows])
 
 
 def _role(split: Split | None, name: str) -> str:
@@ -61,7 +66,7 @@ def per_class_table(metrics: DetectionMetrics, split: Split | None = None, digit
                      *[_fmt(metrics.label_tp_errors[c][m], digits=digits) for m in TP_METRICS]])
     mean_row = ["**mean**", *([""] if split else []), _fmt(metrics.mean_ap, digits=digits), *[""] * len(ths),
                 *[_fmt(metrics.tp_errors[m], digits=digits) for m in TP_METRICS]]
-    return _markdown(header, [*rows, mean_row])
+    return markdown_table(header, [*rows, mean_row])
 
 
 def summary_table(metrics: DetectionMetrics, split: Split | None = None, digits: int = 3) -> str:
@@ -72,7 +77,7 @@ def summary_table(metrics: DetectionMetrics, split: Split | None = None, digits:
     if split is not None:
         header += ["AP_seen", "AP_unseen"]
         row += [_fmt(metrics.ap_seen(split), digits=digits), _fmt(metrics.ap_unseen(split), digits=digits)]
-    return _markdown(header, [row])
+    return markdown_table(header, [row])
 
 
 def comparison_table(results: Mapping[str, DetectionMetrics], split: Split | None = None, percent: bool = True) -> str:
@@ -92,4 +97,4 @@ def comparison_table(results: Mapping[str, DetectionMetrics], split: Split | Non
         rows.append([method, _fmt(m.mean_ap, scale, digits), _fmt(m.nd_score, scale, digits),
                      *([_fmt(m.ap_seen(split), scale, digits), _fmt(m.ap_unseen(split), scale, digits)] if split else []),
                      *[_fmt(aps.get(c, math.nan), scale, digits) for c in classes]])
-    return _markdown(header, rows)
+    return markdown_table(header, rows)

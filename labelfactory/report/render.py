@@ -23,6 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from labelfactory.errors import DataError  # noqa: E402
+from labelfactory.eval.tables import markdown_table  # noqa: E402
 from labelfactory.report.model import ProposalReport  # noqa: E402
 from labelfactory.report.proposals import AR_IOU_THS, CENTER_THS, DISTANCE_EDGES, GROUPS, IOU_THS  # noqa: E402
 from labelfactory.viz.bev import render_bev  # noqa: E402
@@ -181,8 +182,7 @@ def markdown_report(report: ProposalReport, title: str, links: dict[str, Path] |
     if report.notes:
         out += ["", "Notes:", *[f"- {n}" for n in report.notes]]
     for caption, head, rows in summary_tables(report):
-        out += ["", f"## {caption}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        out += ["| " + " | ".join(r) + " |" for r in rows]
+        out += ["", f"## {caption}", "", markdown_table(head, rows)]
     if "recall_vs_distance" in links:
         out += ["", "## Recall vs distance", "", f"![recall vs distance]({links['recall_vs_distance'].as_posix()})"]
     if "bev" in links and report.example is not None:
