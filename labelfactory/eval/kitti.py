@@ -98,39 +98,55 @@ def _clean(gt: KittiLabels, dt: KittiLabels, cls: str, difficulty: int) -> tuple
     return ignored_gt, ignored_dt, int(np.sum(ignored_gt == 0))
 
 
-def _statistics(overlaps: np.ndarray, scores: np.ndarray, ignored_gt: np.ndarray, ignored_dt: np.ndarray,
-                min_overlap: float, thresh: float = 0.0, compute_fp: bool = False) -> tuple[int, int, int, list[float]]:
-    """``tp, fp, fn`` and the TP scores of one image (the port's ``compute_statistics_jit``)."""
+@dataclass(frozen=True)
+class _Image:
+    """One image for one class, difficulty and IoU threshold: ``scores`` / ``ignored_dt`` (D,) as
+    lists, and per GT box that takes part (``ignored_gt`` 0 or 1) and has a detection of IoU above
+    the threshold, ``(ignored_gt, [(detection, IoU), ...])`` in file order. A GT box without such a
+    detection can only be a miss, which precision does not read."""
+
+    scores: list[float]
+    ignored_dt: list[int]
+    gts: list[tuple[int, list[tuple[int, float]]]]
+
+
+def _image(overlaps: np.ndarray, scores: np.ndarray, ignored_gt: np.ndarray, ignored_dt: np.ndarray,
+           min_overlap: float) -> _Image:
+    live = (overlaps > min_overlap) & (ignored_dt != -1)[:, None]
+    gts = [(int(ignored_gt[i]), [(int(j), float(overlaps[j, i])) for j in np.flatnonzero(live[:, i])])
+           for i in np.flatnonzero((ignored_gt != -1) & live.any(axis=0))]
+    return _Image(scores.tolist(), ignored_dt.tolist(), gts)
+
+
+def _statistics(image: _Image, thresh: float = 0.0, compute_fp: bool = False) -> tuple[int, int, list[float]]:
+    """TPs, detections assigned to a GT box (TP or ignored) that count as FP otherwise, and the TP
+    scores of one image: the port's ``compute_statistics_jit`` on the candidate pairs only."""
     no_detection = -10000000.0
-    assigned = np.zeros(len(scores), dtype=bool)
-    below = scores < thresh if compute_fp else np.zeros(len(scores), dtype=bool)
-    tp = fp = fn = 0
+    scores, ignored_dt = image.scores, image.ignored_dt
+    assigned = [False] * len(scores)
+    below = [s < thresh for s in scores] if compute_fp else assigned
+    tp = assigned_counted = 0
     tp_scores: list[float] = []
-    for i in range(len(ignored_gt)):
-        if ignored_gt[i] == -1:
-            continue
+    for ignored_gt, candidates in image.gts:
         det, best, max_overlap, on_ignored = -1, no_detection, 0.0, False
-        for j in range(len(scores)):
-            if ignored_dt[j] == -1 or assigned[j] or below[j]:
+        for j, overlap in candidates:
+            if assigned[j] or below[j]:
                 continue
-            overlap = overlaps[j, i]
-            if not compute_fp and overlap > min_overlap and scores[j] > best:
-                det, best = j, scores[j]
-            elif compute_fp and overlap > min_overlap and (overlap > max_overlap or on_ignored) and ignored_dt[j] == 0:
+            if not compute_fp:
+                if scores[j] > best:
+                    det, best = j, scores[j]
+            elif (overlap > max_overlap or on_ignored) and ignored_dt[j] == 0:
                 max_overlap, det, best, on_ignored = overlap, j, 1.0, False
-            elif compute_fp and overlap > min_overlap and best == no_detection and ignored_dt[j] == 1:
+            elif best == no_detection and ignored_dt[j] == 1:
                 det, best, on_ignored = j, 1.0, True
-        if best == no_detection and ignored_gt[i] == 0:
-            fn += 1
-        elif best != no_detection and (ignored_gt[i] == 1 or ignored_dt[det] == 1):
-            assigned[det] = True
-        elif best != no_detection:
+        if best == no_detection:
+            continue
+        assigned[det] = True
+        assigned_counted += ignored_dt[det] == 0
+        if ignored_gt == 0 and ignored_dt[det] == 0:
             tp += 1
-            tp_scores.append(float(scores[det]))
-            assigned[det] = True
-    if compute_fp:
-        fp = int(np.sum(~(assigned | (ignored_dt == -1) | (ignored_dt == 1) | below)))
-    return tp, fp, fn, tp_scores
+            tp_scores.append(scores[det])
+    return tp, assigned_counted, tp_scores
 
 
 def _thresholds(scores: list[float], num_gt: int) -> list[float]:
@@ -147,19 +163,19 @@ def _thresholds(scores: list[float], num_gt: int) -> list[float]:
     return out
 
 
-def _average_precision(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], num_gt: int,
-                       min_overlap: float) -> float:
-    """AP_R40 over ``frames`` = (overlaps, scores, ignored_gt, ignored_dt) of one class and difficulty."""
+def _average_precision(images: list[_Image], counted_scores: np.ndarray, num_gt: int) -> float:
+    """AP_R40 over ``images`` of one class and difficulty; ``counted_scores``: the scores of every
+    counted detection (``ignored_dt`` 0), whose unassigned part above a threshold are its FPs."""
     if num_gt == 0:
         return float("nan")
-    tp_scores = [s for f in frames for s in _statistics(*f, min_overlap)[3]]
-    thresholds = _thresholds(tp_scores, num_gt)
+    thresholds = _thresholds([s for image in images for s in _statistics(image)[2]], num_gt)
     precision = np.zeros(N_SAMPLE_PTS)
     for k, t in enumerate(thresholds):
-        tp = fp = 0
-        for f in frames:
-            a, b, _, _ = _statistics(*f, min_overlap, thresh=t, compute_fp=True)
-            tp, fp = tp + a, fp + b
+        tp = assigned = 0
+        for image in images:
+            a, b, _ = _statistics(image, thresh=t, compute_fp=True)
+            tp, assigned = tp + a, assigned + b
+        fp = int(np.count_nonzero(counted_scores >= t)) - assigned
         precision[k] = tp / (tp + fp)
     for k in range(len(thresholds)):
         precision[k] = precision[k:].max()
@@ -186,13 +202,14 @@ def evaluate_kitti(gt: Sequence[KittiLabels], dt: Sequence[KittiLabels],
         overlaps = [_overlaps(g, d, metric) for g, d in zip(gt, dt)]
         for cls in classes:
             for di, diff in enumerate(DIFFICULTIES):
-                frames, total = [], 0
+                images, counted, total = [], [], 0
                 for g, d, ov in zip(gt, dt, overlaps):
                     ignored_gt, ignored_dt, n = _clean(g, d, cls, di)
-                    frames.append((ov, d.score, ignored_gt, ignored_dt))
+                    images.append(_image(ov, d.score, ignored_gt, ignored_dt, MIN_OVERLAP[cls]))
+                    counted.append(d.score[ignored_dt == 0])
                     total += n
                 num_gt[cls][diff] = total
-                ap[metric][cls][diff] = _average_precision(frames, total, MIN_OVERLAP[cls])
+                ap[metric][cls][diff] = _average_precision(images, np.concatenate(counted), total)
     return KittiMetrics(ap, num_gt)
 
 
