@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-
 import pyarrow as pa
 
 from labelfactory.data.kitti import KITTI_CAMERA, read_calib
@@ -54,8 +53,9 @@ MAX_TRUNCATION = (0.15, 0.3, 0.5)
 METRICS: tuple[str, ...] = ("3d", "bev")
 #: recall sample points of AP_R40 (the first, recall 0, is left out of the mean).
 N_SAMPLE_PTS = 41
-#: rectified camera frame (x right, y down, z forward) -> a z-up frame (x forward, y left, z up):
-#: the label frame seen as a LiDAR frame, so the package's boxes and IoUs apply unchanged.
+#: a z-up frame (x forward, y left, z up) -> the rectified camera frame (x right, y down, z forward):
+#: ``kitti_to_boxes(labels, UP_TO_RECT)`` gives the label boxes in the box convention in that z-up
+#: frame, so the package's IoUs apply unchanged.
 UP_TO_RECT = np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
 
 
