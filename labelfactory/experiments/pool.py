@@ -4,7 +4,8 @@ On the held-out scenes (``config.holdout``), for the unseen classes of the split
 
 * ``gbs``: raw GBS proposals; ``local``: teacher-rectified GBS proposals (``refine``, source
   local); ``global``: the teacher's own detections (``refine``, source global); ``fused``: the
-  pseudo labels of the pool (``fuse``, all rows but the seen GT copies).
+  pseudo labels of the fused pool (``fuse``, all rows but the seen GT copies); ``pool``: the
+  final pool, the fused pool refined over time (``track``; when that stage has run).
 * Per source (:func:`labelfactory.report.proposal_report`, devkit matching, CVPR-2019 class
   ranges, GT without LiDAR points dropped): AP with centre-distance matching (mean over 0.5 / 1 /
   2 / 4 m and at each), AP at 3D IoU 0.25, recall and precision at 2 m, and the mean centre,
@@ -16,6 +17,9 @@ On the held-out scenes (``config.holdout``), for the unseen classes of the split
   overall and per class (yaw with the devkit's semantics: cones have none, barriers period pi).
 * :func:`all_class_rectification` — the same pairing for every class, seen ones included, from a
   forward pass of the frozen teacher over the held-out frames, with per-class heading-flip counts.
+* Per column, per unseen class: heading reversal, scale and velocity errors of the boxes matched
+  to GT (:mod:`labelfactory.tracking.metrics`); ``pool.json``'s ``columns`` holds them with each
+  column's ``ap``, ``recall_2m`` and ``precision_2m``.
 """
 
 from __future__ import annotations
@@ -39,9 +43,10 @@ from labelfactory.report.model import ProposalReport
 from labelfactory.schemas import LABELS
 from labelfactory.schemas.codecs import box_array, read_boxes
 from labelfactory.store.run import RunStore
+from labelfactory.tracking import metrics as track_metrics
 
 #: Pool sources in report order.
-POOL_SOURCES: tuple[str, ...] = ("gbs", "local", "global", "fused")
+POOL_SOURCES: tuple[str, ...] = ("gbs", "local", "global", "fused", "pool")
 PAIR_RADIUS = 2.0  # m: a GBS box is paired with the nearest same-class GT within this BEV distance
 
 
@@ -67,6 +72,9 @@ def pool_sources(run_dir: Path, split: Split) -> dict[str, pa.Table]:
         "global": refine.filter(pc.equal(refine["source"], "global")),
         "fused": fuse.filter(pc.not_equal(fuse["source"], "gt")),
     }
+    if RunStore(run_dir).has_output("track"):
+        pool = _read(run_dir, "track")
+        tables["pool"] = pool.filter(pc.not_equal(pool["source"], "gt"))
     return {k: t.filter(pc.is_in(t["class_name"], unseen)) for k, t in tables.items()}
 
 
@@ -251,15 +259,21 @@ def pool_report(config, out_dir: Path | None = None) -> tuple[str, dict]:
     gt = gt_table(frames_tbl)
     sources = pool_sources(run_dir, split)
     rows = []
-    for name in POOL_SOURCES:
+    columns = {}
+    for name in (n for n in POOL_SOURCES if n in sources):
         rep = proposal_report(gt, sources[name], split, frames=frames, class_range=dict(CVPR_2019_CLASS_RANGE))
         rows.append(_row(name, rep))
+        per_class = track_metrics.class_errors(gt, sources[name], list(split.unseen), frames, dict(CVPR_2019_CLASS_RANGE))
+        columns[name] = {"ap": rows[-1]["AP"], "recall_2m": rows[-1]["recall@2m"],
+                         "precision_2m": rows[-1]["precision@2m"], "unseen": track_metrics.pooled(per_class),
+                         "per_class": per_class}
     paired = paired_refinement(sources["gbs"], sources["local"], gt, frames)
     all_classes = all_class_rectification(run_dir, frames_tbl, _read(run_dir, "gbs"), frames)
     store = RunStore(run_dir)
     transfer = store.read_artifact_info("teacher").get("transfer") if store.has_output("teacher") else None
     md = _markdown(rows, paired, all_classes, transfer, split, len(frames), run_dir)
-    result = {"run": str(run_dir), "split": split.name, "unseen": list(split.unseen), "frames": len(frames),
+    md += "\n".join(track_metrics.markdown_lines(columns)) + "\n"
+    result = {"columns": columns, "run": str(run_dir), "split": split.name, "unseen": list(split.unseen), "frames": len(frames),
               "sources": rows, "paired_refinement": paired, "all_class_rectification": all_classes,
               "transfer_calibration": transfer}
     out_dir = Path(out_dir or store.reports_dir("pool"))

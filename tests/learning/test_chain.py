@@ -46,7 +46,8 @@ def test_eval_and_pool_report_on_held_out_frames(chain_run, tmp_path):
     metrics, paths = eval_stage(cfg, "predict", tmp_path / "eval", frames=frames)
     assert 0.0 <= metrics.mean_ap <= 1.0 and paths["markdown"].exists()
     md, result = pool_report(cfg, tmp_path / "pool")
-    assert [r["source"] for r in result["sources"]] == ["gbs", "local", "global", "fused"]
+    assert [r["source"] for r in result["sources"]] == ["gbs", "local", "global", "fused", "pool"]  # pool: track ran
+    assert set(result["columns"]) == {"gbs", "local", "global", "fused", "pool"} and "| pool |" in md
     assert result["frames"] == len(frames) == sum(1 for _ in frames)
     assert (tmp_path / "pool" / "pool.md").read_text() == md and json.loads((tmp_path / "pool" / "pool.json").read_text())
     for row in result["sources"]:
