@@ -326,8 +326,10 @@ def eval_cmd(
 ):
     """nuScenes mAP / NDS (devkit-exact), AP on seen and unseen classes, per-class table."""
     from labelfactory.eval.run import eval_stage
+    from labelfactory.report.run import check_box_stage
 
     cfg = _load(config, set_)
+    check_box_stage(stage)
     _, paths = eval_stage(cfg, stage, out)
     console.print(paths["markdown"].read_text(), highlight=False, markup=False)
 

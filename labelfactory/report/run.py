@@ -21,6 +21,26 @@ def _stage_table(run_dir: Path, stage: str) -> pa.Table:
     return RunStore(run_dir).read_table(stage)
 
 
+def box_stages() -> list[str]:
+    """Registered stages whose rows are 3D boxes (the ones a report, eval or viz can draw or score)."""
+    from labelfactory.geometry.boxes import BOX_COLUMNS
+    from labelfactory.stages import all_stages
+
+    need = {"frame_id", "class_name", "score", *BOX_COLUMNS}
+    return [n for n, st in all_stages().items() if st.schema is not None and need <= set(st.schema.names)]
+
+
+def check_box_stage(stage: str, option: str = "--stage") -> None:
+    """A usage error (exit 2) naming the valid stages when ``stage`` is not a box stage."""
+    valid = box_stages()
+    if stage not in valid:
+        from labelfactory.errors import ConfigError
+        from labelfactory.stages import all_stages
+
+        what = "holds no 3D boxes" if stage in all_stages() else "is not a stage"
+        raise ConfigError(f"{stage!r} {what}", where=option, fix=f"use one of: {', '.join(valid)}")
+
+
 def _wide_console():
     """A console wide enough for the report tables even when stdout is not a terminal."""
     from rich.console import Console
@@ -64,6 +84,7 @@ def report_stage(config, stage: str, out_dir: Path | None = None, title: str | N
     from labelfactory.report import print_report, proposal_report, write_report
     from labelfactory.viz import render_frame
 
+    check_box_stage(stage)
     run_dir = Path(config.run.dir)
     frames_tbl = _stage_table(run_dir, "ingest")
     split = config.classes.split_obj()
@@ -97,6 +118,8 @@ def render_run(config, stage: str | None, out_dir: Path, frames: list[str] | Non
     """BEV + camera PNGs of some frames of a run, labels from ``stage`` (None: GT only)."""
     from labelfactory.viz import render_frames
 
+    if stage:
+        check_box_stage(stage)
     run_dir = Path(config.run.dir)
     frames_tbl = _stage_table(run_dir, "ingest")
     labels = _stage_table(run_dir, stage) if stage else None
