@@ -23,7 +23,10 @@ and ``"traffic_cone"`` both work); anything else raises :class:`UnknownClassErro
 Images the map does not know are *unmatched*: logged as a warning and counted in the shard
 metadata. A frame (or a camera of it) that the file does not cover at all raises
 :class:`DataError` (formats with an image list only: ``coco``, ``sam3``), so a partial export
-never silently reads as "nothing detected".
+never silently reads as "nothing detected". For every format, a file whose frames cover less
+than ``min_frame_fraction`` of the run's frames (none at all, e.g. another dataset's export)
+raises a :class:`DataError` naming what it did match, and detections whose camera names differ
+from the frame's only in case (``cam_front``) are an error, not zero detections.
 """
 
 from __future__ import annotations
@@ -35,15 +38,18 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 from labelfactory.data.frame import Frame
 from labelfactory.detectors.base import Detections2D, file_digest
 from labelfactory.detectors.formats import ClassResolver, ImageMap, read_coco, read_parquet, read_sam3
 from labelfactory.detectors.registry import Backend
-from labelfactory.errors import ConfigError, DataError
+from labelfactory.errors import ConfigError, DataError, LabelFactoryError
 
 log = logging.getLogger(__name__)
+
+#: default of ``detect2d.file.min_frame_fraction``.
+MIN_FRAME_FRACTION = 0.5
 
 class FileConfig(BaseModel):
     """Where the imported detections are and how to read them."""
@@ -58,6 +64,10 @@ class FileConfig(BaseModel):
     image_map: str | None = None
     #: source category / prompt name -> detection class ("" = ignore that category).
     class_map: dict[str, str] = {}
+    #: the file must hold detections (or, coco/sam3, an image) of at least this fraction of the
+    #: run's frames (the default is left out of the dumped config, so cache keys stay as they were).
+    min_frame_fraction: float = Field(MIN_FRAME_FRACTION, ge=0.0, le=1.0,
+                                      exclude_if=lambda v: v == MIN_FRAME_FRACTION)
 
 
 @dataclass(frozen=True)
@@ -206,6 +216,13 @@ class FileDetector:
                                 where=where, fix="check the image map (wrong camera?) and the box pixel units")
             parts.append(dets.select(np.isin(dets.class_names, np.asarray(self.classes, dtype=object))))
         other = sorted(set(frame_groups) - {c.name for c in frame.cameras})
+        by_case = {c.name.lower(): c.name for c in frame.cameras}
+        renamed = [(o, by_case[o.lower()]) for o in other if o.lower() in by_case]
+        if renamed:
+            raise DataError(f"frame {frame.frame_id}: detections of cameras {[o for o, _ in renamed]} differ from the "
+                            f"frame's {[c for _, c in renamed]} only in case", where=where,
+                            fix="write the camera names exactly as the dataset does (e.g. in the image map / "
+                                "camera column)")
         if other:
             log.warning("%s: frame %s: detections of cameras %s not in the frame (dataset.cameras?) are ignored",
                         where, frame.frame_id, other)
@@ -226,8 +243,55 @@ def metadata(cfg: FileConfig) -> dict[str, str]:
     }
 
 
+def check_run_coverage(index: DetectionIndex, run_frames: list[str], min_fraction: float) -> None:
+    """Raise :class:`DataError` when the file's frames cover none, or less than ``min_fraction``,
+    of ``run_frames``; the message names what matched and what the file holds."""
+    in_file = set(index.groups) | set(index.covered or {})
+    matched = [f for f in run_frames if f in in_file]
+    if run_frames and (not matched or len(matched) < min_fraction * len(run_frames)):
+        cameras = sorted({c for cams in index.groups.values() for c in cams} | {c for cams in (index.covered or {}).values()
+                                                                                for c in cams})
+        raise DataError(
+            f"the detections file matches {len(matched)} of the run's {len(run_frames)} frames "
+            f"({'none' if not matched else ', '.join(matched[:3]) + (' ...' if len(matched) > 3 else '')}); "
+            f"it holds {len(in_file)} frames (e.g. {sorted(in_file)[:3]}) and cameras {cameras[:8]}, the run's frames "
+            f"are e.g. {run_frames[:3]}", where=index.source,
+            fix="import the detections of this dataset (frame ids as ingest lists them), or lower "
+                f"detect2d.file.min_frame_fraction (now {min_fraction})")
+
+
+def _run_frames(config) -> list[str] | None:
+    """The run's frame ids from its dataset adapter; None outside a run (a ``config`` without a
+    ``run`` section or a dataset that cannot be listed; in a run, ingest has listed it already).
+    Cached per process by the dataset config and the stats of its root folder's entries."""
+    dataset = getattr(config, "dataset", None)
+    if dataset is None or getattr(config, "run", None) is None:
+        return None
+    root = Path(dataset.root)
+    try:
+        stamp = tuple(sorted((p.name, p.stat().st_mtime_ns) for p in root.iterdir())) if root.is_dir() else ()
+    except OSError:
+        stamp = ()
+    frames = _listed_frames(dataset.model_dump_json(), stamp)
+    return None if frames is None else list(frames)
+
+
+@lru_cache(maxsize=4)
+def _listed_frames(dataset_json: str, stamp: tuple) -> tuple[str, ...] | None:
+    from labelfactory.data.adapters import DatasetConfig, make_adapter
+
+    try:
+        return tuple(make_adapter(DatasetConfig.model_validate_json(dataset_json)).list_frames())
+    except LabelFactoryError:
+        return None
+
+
 def _build(section, classes: tuple[str, ...], config) -> FileDetector:
-    return FileDetector(load_index(section.file), classes)
+    index = load_index(section.file)
+    run_frames = _run_frames(config)
+    if run_frames is not None:
+        check_run_coverage(index, run_frames, section.file.min_frame_fraction)
+    return FileDetector(index, classes)
 
 
 def external_inputs(section) -> list[str]:

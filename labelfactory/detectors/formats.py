@@ -142,8 +142,8 @@ def read_coco(path: Path, resolve: ClassResolver) -> tuple[Rows, set[str]]:
                               fix="give a results list or an object with images, categories and annotations")
         results = raw["annotations"]
         try:
-            images = {img["id"]: str(img["file_name"]) for img in raw.get("images", [])}
-            categories = {cat["id"]: str(cat["name"]) for cat in raw.get("categories", [])}
+            images = _by_id(raw.get("images", []), "file_name", "image", path)
+            categories = _by_id(raw.get("categories", []), "name", "category", path)
         except (KeyError, TypeError) as exc:
             raise SchemaError(f"COCO images need id/file_name and categories id/name ({exc!r})", where=path,
                               fix="re-export the COCO file") from None
@@ -185,6 +185,19 @@ def read_coco(path: Path, resolve: ClassResolver) -> tuple[Rows, set[str]]:
         if cls is not None:
             rows.add(image, box, score, cls)
     return rows, listed
+
+
+def _by_id(entries: list, field: str, what: str, path: Path) -> dict:
+    """``id -> str(entry[field])`` of COCO ``images``/``categories``; an id listed twice is an error
+    (the later entry would silently replace the earlier one)."""
+    out: dict = {}
+    for entry in entries:
+        key, value = entry["id"], str(entry[field])
+        if key in out:
+            raise SchemaError(f"COCO {what} id {key!r} is listed twice ({out[key]!r} and {value!r})", where=path,
+                              fix=f"give every {what} its own id (re-export the COCO file)")
+        out[key] = value
+    return out
 
 
 def sam3_files(root: Path, image_map: ImageMap | None) -> list[tuple[Path, tuple[str, str] | None, str]]:
