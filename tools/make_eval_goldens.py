@@ -17,6 +17,14 @@ devkit's own code (``EvalBoxes``/``DetectionBox``, ``load_prediction``, ``add_ce
   scores copied across samples), NaN GT/prediction velocities, empty attributes, matches placed
   just inside/outside the thresholds, equidistant GT pairs, class-range and ``num_pts == 0``
   filtering, bike racks, barrier half-turn flips, classes without GT or without predictions.
+* ``run_gbs.json``: a small synthetic *run* end to end. The outer process (the project's Python,
+  run this script with it: ``.venv/bin/python tools/make_eval_goldens.py``) generates the tiny
+  synthetic dataset of the tests (:data:`RUN_DATASET`), runs it through ``gbs`` and writes
+  ``labelfactory export --stage gbs --format nuscenes-submission``; the devkit then runs
+  ``DetectionEval`` on the dataset's own tables with a custom split of all its scenes (1.2.0 reads
+  it from ``<dataroot>/<version>/splits.json``). Stored: the submission's results and the devkit's
+  metrics; ``tests/eval/test_eval_run_golden.py`` reruns the same run and pins that
+  ``labelfactory eval`` equals them. ``--no-run`` skips it (e.g. from a Python without the project).
 
 CI never runs this; tests only read the stored files. NaN is stored as JSON ``null``.
 """
@@ -43,6 +51,11 @@ SIZE_WLH = {  # rough (w, l, h) per class, only to make plausible fixtures
     "bicycle": (0.6, 1.7, 1.3), "traffic_cone": (0.4, 0.4, 1.0), "barrier": (2.5, 0.5, 1.0),
 }
 THRESHOLDS = (0.5, 1.0, 2.0, 4.0)
+#: ``labelfactory.data.synthetic.generate`` arguments of the run golden (the tests' tiny dataset).
+RUN_DATASET = dict(frames=12, scenes=3, seed=7, width=200, height=112)
+RUN_VERSION = "v1.0-synthetic"
+RUN_STAGE = "gbs"
+RUN_SPLIT = "labelfactory_run"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -61,19 +74,85 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--venv", type=Path, default=REPO / "build" / "devkit-venv")  # build/ is git-ignored
     parser.add_argument("--out", type=Path, default=REPO / "tests" / "eval" / "goldens")
+    parser.add_argument("--no-run", action="store_true", help="skip run_gbs.json (needs the project's Python)")
     parser.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--run-root", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if not args.inside:
         python = ensure_venv(args.venv)
         env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-        cmd = [str(python), str(Path(__file__).resolve()), "--inside", "--out", str(args.out)]
-        raise SystemExit(subprocess.run(cmd, env=env).returncode)
+        with tempfile.TemporaryDirectory() as tmp:
+            cmd = [str(python), str(Path(__file__).resolve()), "--inside", "--out", str(args.out)]
+            if not args.no_run:
+                cmd += ["--run-root", str(make_run(Path(tmp)))]
+            raise SystemExit(subprocess.run(cmd, env=env).returncode)
     generate(args.out)
+    if args.run_root:
+        write(args.out / "run_gbs.json", run_golden(args.run_root))
+
+
+def run_config(dataset_root: Path, run_dir: Path):
+    """The config of the golden run (also what the test builds)."""
+    from labelfactory.config import load_config
+
+    return load_config(None, [f'run.dir="{run_dir}"', "run.shard_size=4", 'dataset.kind="nuscenes"',
+                              f'dataset.root="{dataset_root}"', f'dataset.version="{RUN_VERSION}"'])
+
+
+def make_run(tmp: Path) -> Path:
+    """Outer process: dataset + run through ``gbs`` + the submission export under ``tmp``; returns
+    ``tmp`` (``dataset/`` with ``splits.json``, ``results.json``)."""
+    sys.path.insert(0, str(REPO))
+    from labelfactory.data.synthetic import generate as generate_dataset
+    from labelfactory.export import export_stage
+    from labelfactory.runtime.runner import Runner
+    from labelfactory.store.run import RunStore
+
+    root = tmp / "dataset"
+    generate_dataset(root, **RUN_DATASET)
+    cfg = run_config(root, tmp / "run")
+    runner = Runner(cfg)
+    try:
+        runner.run(until=RUN_STAGE)
+    finally:
+        runner.close()
+    paths = export_stage(cfg, RUN_STAGE, "nuscenes-submission", tmp / "export")
+    (tmp / "results.json").write_bytes(paths[0].read_bytes())
+    scenes = sorted(set(RunStore(cfg.run.dir).read_table("ingest").column("scene_id").to_pylist()))
+    (root / RUN_VERSION / "splits.json").write_text(json.dumps({RUN_SPLIT: scenes}))
+    return tmp
 
 
 # ---------------------------------------------------------------------------------------------
 # inner process (devkit venv)
 # ---------------------------------------------------------------------------------------------
+def run_golden(tmp: Path) -> dict:
+    """The devkit's ``DetectionEval`` of ``tmp/results.json`` on the tables under ``tmp/dataset``."""
+    from nuscenes import NuScenes
+    from nuscenes.eval.common.config import config_factory
+    from nuscenes.eval.detection.evaluate import DetectionEval
+
+    nusc = NuScenes(version=RUN_VERSION, dataroot=str(tmp / "dataset"), verbose=False)
+    scene_names = {s["token"]: s["name"] for s in nusc.scene}
+    split = json.loads((tmp / "dataset" / RUN_VERSION / "splits.json").read_text())[RUN_SPLIT]
+    assert sorted(split) == sorted(scene_names.values()), "the run's scenes are not the dataset's scenes"
+    with tempfile.TemporaryDirectory() as out:
+        evaluator = DetectionEval(nusc, config_factory("detection_cvpr_2019"), str(tmp / "results.json"),
+                                  eval_set=RUN_SPLIT, output_dir=out, verbose=False)
+        metrics, _ = evaluator.evaluate()
+        n_gt, n_pred = len(evaluator.gt_boxes.all), len(evaluator.pred_boxes.all)
+    return {
+        "description": f"labelfactory export --stage {RUN_STAGE} --format nuscenes-submission of a run of the "
+                       f"synthetic dataset {RUN_DATASET}, scored by DetectionEval (custom split of all scenes)",
+        "environment": environment(),
+        "dataset": RUN_DATASET,
+        "stage": RUN_STAGE,
+        "scenes": split,
+        "results": json.loads((tmp / "results.json").read_text())["results"],
+        "filtered_counts": {"gt": n_gt, "pred": n_pred},
+        "devkit": {"metrics": metrics_payload(metrics)},
+    }
+
 def clean(obj):
     """JSON-safe copy: NaN -> None, numpy scalars -> Python, dict keys -> str."""
     import numpy as np

@@ -1,9 +1,10 @@
 """Evaluate a run's label or prediction stage with the devkit-exact nuScenes metric.
 
-GT comes from the ingest frames (all classes); predictions from any stage in the ``labels`` /
-``proposals`` schema. Boxes stay in each frame's lidar frame (the metric is invariant to the rigid
-lidar -> global motion), with ego translations for the class-range filter. On a KITTI run the KITTI
-3D/BEV AP_R40 table (:mod:`labelfactory.eval.kitti`, GT from the label files) follows.
+Predictions come from any stage in the ``labels`` / ``proposals`` schema, GT from the dataset's
+nuScenes tables or the ingest frames (all classes); both are scored in the GLOBAL frame, as the
+devkit scores a ``labelfactory export --format nuscenes-submission`` file of the same stage
+(:func:`eval_tables`). On a KITTI run the KITTI 3D/BEV AP_R40 table
+(:mod:`labelfactory.eval.kitti`, GT from the label files) follows.
 """
 
 from __future__ import annotations
@@ -11,58 +12,49 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from labelfactory.data.rows import gt_table
 from labelfactory.errors import StageError
-from labelfactory.eval.boxes import EvalBoxes
 from labelfactory.eval.kitti import eval_kitti_run, kitti_table
 from labelfactory.eval.nuscenes import DetectionMetrics, evaluate
+from labelfactory.eval.nuscenes_gt import load_table_gt
+from labelfactory.eval.run_boxes import ingest_gt_boxes, prediction_boxes
 from labelfactory.eval.tables import per_class_table, summary_table
-from labelfactory.geometry.boxes import transform_points
-from labelfactory.schemas.codecs import box_array
 from labelfactory.store.run import RunStore
 
 
-def _boxes(tbl: pa.Table) -> np.ndarray:
-    return box_array(tbl) if tbl.num_rows else np.zeros((0, 7))
-
-
-def _ego(tbl: pa.Table, lidar2ego: dict[str, np.ndarray]) -> np.ndarray:
-    boxes = _boxes(tbl)
-    out = np.zeros((len(boxes), 3))
-    fids = tbl.column("frame_id").to_pylist()
-    for fid in set(fids):
-        idx = [i for i, f in enumerate(fids) if f == fid]
-        out[idx] = transform_points(boxes[idx, :3], lidar2ego[fid])
-    return out
-
-
-def _velocity(tbl: pa.Table) -> np.ndarray | None:
-    if "vx" not in tbl.column_names:
+def table_dir_of(dataset) -> Path | None:
+    """The nuScenes table folder the run's ``[dataset]`` reads (kinds backed by the nuScenes
+    adapter: ``nuscenes``, ``synthetic``), None for other kinds."""
+    if dataset is None:
         return None
-    return np.stack([tbl.column("vx").to_numpy(zero_copy_only=False), tbl.column("vy").to_numpy(zero_copy_only=False)], axis=1)
+    from labelfactory.data.adapters import make_adapter
+    from labelfactory.data.nuscenes import NuScenesAdapter
+
+    adapter = make_adapter(dataset)
+    return adapter.table_dir if isinstance(adapter, NuScenesAdapter) else None
 
 
-def eval_tables(frames_tbl: pa.Table, pred: pa.Table, frames: list[str] | None = None) -> DetectionMetrics:
-    """nuScenes metrics of ``pred`` against the GT of ``frames_tbl`` (restricted to ``frames``)."""
-    lidar2ego = {f: np.asarray(m).reshape(4, 4) for f, m in zip(frames_tbl.column("frame_id").to_pylist(),
-                                                               frames_tbl.column("lidar2ego").to_pylist())}
-    gt = gt_table(frames_tbl)
+def eval_tables(frames_tbl: pa.Table, pred: pa.Table, frames: list[str] | None = None,
+                dataset=None) -> DetectionMetrics:
+    """nuScenes metrics of ``pred`` against the GT of the ingest ``frames_tbl`` (restricted to
+    ``frames``), in the global frame (:mod:`labelfactory.eval.run_boxes`). With the run's
+    ``dataset`` section of a nuScenes-table kind, GT, bike racks and sample order come from the
+    tables as the devkit loads them (:mod:`labelfactory.eval.nuscenes_gt`); otherwise GT is the
+    ingest GT taken back to the global frame."""
     if frames is not None:
         keep = pa.array(frames)
-        gt = gt.filter(pc.is_in(gt["frame_id"], keep)) if gt.num_rows else gt
+        frames_tbl = frames_tbl.filter(pc.is_in(frames_tbl["frame_id"], keep))
         pred = pred.filter(pc.is_in(pred["frame_id"], keep)) if pred.num_rows else pred
-    gt_boxes = EvalBoxes.from_boxes(gt.column("frame_id").to_pylist() if gt.num_rows else [], gt.column("class_name").to_pylist() if gt.num_rows else [],
-                                    _boxes(gt), velocity=_velocity(gt) if gt.num_rows else None,
-                                    num_pts=gt.column("num_points").to_numpy() if gt.num_rows else None,
-                                    ego_translation=_ego(gt, lidar2ego) if gt.num_rows else None, source="GT")
-    pred_boxes = EvalBoxes.from_boxes(pred.column("frame_id").to_pylist(), pred.column("class_name").to_pylist(), _boxes(pred),
-                                      score=pred.column("score").to_numpy(zero_copy_only=False).astype(np.float64),
-                                      velocity=_velocity(pred), ego_translation=_ego(pred, lidar2ego), source="predictions")
-    return evaluate(gt_boxes, pred_boxes)
+    pred_boxes = prediction_boxes(frames_tbl, pred)
+    table_dir = table_dir_of(dataset)
+    if table_dir is None:
+        gt_boxes, racks, order = ingest_gt_boxes(frames_tbl, gt_table(frames_tbl)), None, None
+    else:
+        gt_boxes, racks, order = load_table_gt(table_dir, frames_tbl.column("frame_id").to_pylist())
+    return evaluate(gt_boxes, pred_boxes, bike_racks=racks, sample_order=order)
 
 
 def _copies_note(copies: int, sources: tuple[str, ...], split) -> str:
@@ -81,7 +73,7 @@ def eval_stage(config, stage: str, out_dir: Path | None = None, frames: list[str
     rows = pred.num_rows
     if "source" in pred.column_names and exclude_sources:
         pred = pred.filter(pc.invert(pc.is_in(pred["source"], pa.array(list(exclude_sources)))))
-    metrics = eval_tables(frames_tbl, pred, frames)
+    metrics = eval_tables(frames_tbl, pred, frames, config.dataset)
     split = config.classes.split_obj()
     out_dir = Path(out_dir or store.reports_dir(f"eval_{stage}"))
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -160,7 +160,7 @@ def run_ablation(config, variants: tuple[Variant, ...] = VARIANTS, out_dir: Path
         with PeakMemory() as mem:
             _run(vcfg, console, until="predict")  # shared stages are fresh links; student and predict run
         seconds = time.time() - t0
-        metrics = eval_tables(frames_tbl, vstore.read_table("predict"), frames)
+        metrics = eval_tables(frames_tbl, vstore.read_table("predict"), frames, config.dataset)
         info = vstore.read_artifact_info("student")
         results.append(VariantResult(variant, vdir, metrics, seconds, mem.peak, info))
     table = comparison_table({r.variant.label: r.metrics for r in results}, split)

@@ -11,6 +11,7 @@ import numpy as np
 
 from labelfactory.classes import CLASSES
 from labelfactory.eval import EvalBoxes, with_ego_translation
+from labelfactory.eval.nuscenes_gt import annotation_boxes
 from labelfactory.geometry.rotations import quaternion_yaw
 
 GOLDENS = Path(__file__).parent / "goldens"
@@ -41,16 +42,8 @@ def fuzz_inputs(golden: dict, yaw_source: str = "devkit"):
         pred = _with_yaw(pred, nan_array(golden["devkit"]["pred_yaw"]))
     ego = {s: np.array(v) for s, v in golden["ego_position"].items()}
     gt, pred = with_ego_translation(gt, ego), with_ego_translation(pred, ego)
-    racks = {s: rack_boxes(rs) for s, rs in golden["bike_racks"].items()}
+    racks = {s: annotation_boxes(rs) for s, rs in golden["bike_racks"].items()}
     return gt, pred, racks
-
-
-def rack_boxes(racks: list[dict]) -> np.ndarray:
-    """nuScenes rack annotations (translation, size w l h, rotation) -> labelfactory (K, 7) boxes."""
-    t = np.array([r["translation"] for r in racks], dtype=float)
-    wlh = np.array([r["size"] for r in racks], dtype=float)
-    yaw = quaternion_yaw(np.array([r["rotation"] for r in racks], dtype=float))
-    return np.concatenate([t, wlh[:, [1, 0, 2]], yaw[:, None]], axis=1)
 
 
 def _with_yaw(boxes: EvalBoxes, yaw: np.ndarray) -> EvalBoxes:
