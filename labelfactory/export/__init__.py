@@ -50,8 +50,10 @@ def export_stage(config, stage: str, fmt: str, out_dir: str | Path | None = None
     """Write ``stage`` of the run of ``config`` in format ``fmt`` under ``out_dir`` (default
     ``<run>/export/<fmt>``); returns the paths written, ``export.json`` last."""
     from labelfactory.export.pool import load_pool
+    from labelfactory.report.run import check_box_stage
 
     spec = export_format(fmt)
+    check_box_stage(stage)
     pool = load_pool(config, stage)
     out = Path(out_dir) if out_dir is not None else pool.run_dir / "export" / fmt
     out.mkdir(parents=True, exist_ok=True)

@@ -20,7 +20,6 @@ import pyarrow as pa
 from labelfactory.boxes import Boxes
 from labelfactory.data.frame import Frame
 from labelfactory.data.rows import frame_from_row
-from labelfactory.errors import ConfigError
 from labelfactory.geometry.boxes import count_points_in_boxes
 from labelfactory.schemas.codecs import read_boxes
 from labelfactory.store.run import RunStore
@@ -71,9 +70,6 @@ def load_pool(config, stage: str) -> Pool:
 def pool_of_tables(config, stage: str, run_dir: Path, frames_tbl: pa.Table, table: pa.Table) -> Pool:
     """The pool of ``table`` (``labels`` or ``proposals`` rows of ``stage``) over the ingest
     ``frames_tbl``; rows of a frame that is not in ``frames_tbl`` are counted as left out."""
-    if not {"label_id", "proposal_id"} & set(table.column_names):
-        raise ConfigError(f"stage {stage} holds no 3D boxes (columns {table.column_names[:4]}, ...)", where="--stage",
-                          fix="export a box stage: fuse (the label pool), predict, gbs, discovery or refine")
     frames = [frame_from_row(r) for r in frames_tbl.to_pylist()]
     boxes = read_boxes(table, source=stage, where=f"stage {stage} of {run_dir}")
     if not boxes.has("velocity"):

@@ -42,7 +42,9 @@ def test_unknown_format_and_missing_stage_are_clear_errors(tiny_run, tmp_path):
     result = CliRunner().invoke(app, ["export", "--format", "kitti", "--stage", "fuse", *args])
     assert result.exit_code != 0 and "run it first" in result.output
     result = CliRunner().invoke(app, ["export", "--format", "kitti", "--stage", "detect2d", *args])
-    assert result.exit_code == 2 and "holds no 3D boxes" in result.output and "fuse" in result.output
+    assert result.exit_code == 2 and "'detect2d' holds no 3D boxes" in result.output and "fuse" in result.output
+    result = CliRunner().invoke(app, ["export", "--format", "kitti", "--stage", "fuze", *args])
+    assert result.exit_code == 2 and "'fuze' is not a stage" in result.output and "predict" in result.output
 
 
 def test_export_stage_into_a_chosen_folder(tiny_run, tmp_path):
