@@ -19,7 +19,9 @@ Modules: :mod:`.boxes` (``EvalBoxes``), :mod:`.matching` (greedy matching, dista
 :mod:`.nuscenes` (accumulate / calc_ap / calc_tp / evaluate), :mod:`.filter` (class range,
 num_pts, bike racks), :mod:`.tables` (Markdown tables), :mod:`.export` (nuScenes submission
 JSON, KITTI labels), :mod:`.constants` (the devkit's constants), :mod:`.config`
-(``DetectionConfig``), :mod:`.reference` (the per-box devkit loop, for cross-checks).
+(``DetectionConfig``), :mod:`.reference` (the per-box devkit loop, for cross-checks),
+:mod:`.run_boxes` (a run's boxes in the global frame), :mod:`.nuscenes_gt` (GT from the
+nuScenes tables as the devkit's ``load_gt``), :mod:`.run` (the ``eval`` command).
 """
 
 from labelfactory.eval.boxes import EvalBoxes

@@ -174,13 +174,11 @@ class EvalBoxes:
     ) -> "EvalBoxes":
         """From labelfactory boxes ``(N, 7)`` ``(x, y, z, l, w, h, yaw)`` (see ``geometry.boxes``).
 
-        The boxes' frame becomes the evaluation frame: centre distances, yaw differences and
-        velocity errors are invariant under the rigid z-rotations between lidar, ego and global
-        frames, so evaluating per-frame lidar boxes gives the devkit's numbers whenever GT and
-        predictions share the frame. The class-range filter reads ``ego_translation`` (centre
-        minus the ego origin, default: the centre itself); for LiDAR-frame boxes pass
-        ``transform_points(boxes[:, :3], lidar2ego)`` of each frame, since the devkit measures
-        ranges from the ego origin (about 1 m behind nuScenes' LIDAR_TOP).
+        The boxes' frame becomes the evaluation frame. The devkit scores GLOBAL boxes; since
+        nuScenes' LIDAR_TOP is tilted against global z, LiDAR-frame boxes do not give its numbers
+        (:mod:`labelfactory.eval.run_boxes` takes a run's boxes to the global frame). The
+        class-range filter reads ``ego_translation`` (centre minus the ego position, default:
+        the centre itself).
         """
         b = as_boxes(boxes, "boxes")
         return cls(

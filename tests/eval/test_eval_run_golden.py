@@ -103,3 +103,30 @@ def test_the_golden_is_not_trivial(golden_run):
     dev = golden["devkit"]["metrics"]
     assert sum(ap > 0 for ap in dev["mean_dist_aps"].values()) >= 3
     assert 0 < dev["tp_errors"]["attr_err"] < 1
+
+
+def test_ingest_gt_back_in_the_global_frame_is_the_tables_gt(golden_run):
+    """Without tables (other dataset kinds) GT is the ingest GT taken back to the global frame:
+    the tables' boxes up to the float32 storage of the run."""
+    from labelfactory.data.rows import gt_table
+    from labelfactory.eval.nuscenes_gt import load_table_gt
+    from labelfactory.eval.run import table_dir_of
+    from labelfactory.eval.run_boxes import ingest_gt_boxes
+    from labelfactory.geometry.boxes import normalize_yaw
+    from labelfactory.store.run import RunStore
+
+    cfg, _ = golden_run
+    frames = RunStore(cfg.run.dir).read_table("ingest")
+    ours = ingest_gt_boxes(frames, gt_table(frames))
+    tables, _, _ = load_table_gt(table_dir_of(cfg.dataset), frames.column("frame_id").to_pylist())
+    by_frame = {s: np.flatnonzero(tables.sample == s) for s in tables.samples()}
+    rows = np.concatenate([by_frame.get(s, []) for s in ours.samples()]).astype(int)  # ingest's frame order
+    assert len(ours) == len(tables) > 50 and (ours.name == tables.name[rows]).all()
+    np.testing.assert_allclose(ours.translation, tables.translation[rows], rtol=0, atol=5e-4)
+    np.testing.assert_allclose(ours.ego_translation, tables.ego_translation[rows], rtol=0, atol=5e-4)
+    np.testing.assert_allclose(ours.size, tables.size[rows], rtol=1e-6)
+    np.testing.assert_allclose(normalize_yaw(ours.yaw - tables.yaw[rows]), 0, atol=1e-5)
+    known = np.isfinite(tables.velocity[rows]).all(axis=1)
+    assert known.any() and (np.isnan(ours.velocity[~known])).all()
+    np.testing.assert_allclose(ours.velocity[known], tables.velocity[rows][known], rtol=0, atol=1e-4)
+    assert (ours.num_pts == tables.num_pts[rows]).all()
