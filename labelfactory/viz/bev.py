@@ -20,10 +20,10 @@ from labelfactory.geometry.boxes import bev_corners, transform_boxes, transform_
 from labelfactory.viz.colors import BACKGROUND_RGB, EGO_RGB, GT_SOURCE, RING_RGB, rgb_to_bgr, source_bgr
 from labelfactory.viz.draw import (
     HEADER_LINE_PX,
+    LabelPlacer,
     box_layer,
     header,
     legend_entries,
-    put_label,
     source_layers,
     write_png,
 )
@@ -62,6 +62,12 @@ class BevView:
     def to_pixel_int(self, xy: np.ndarray) -> np.ndarray:
         """As :meth:`to_pixel`, rounded to int32 pixel indices (what the renderer draws)."""
         return np.round(self.to_pixel(xy)).astype(np.int32)
+
+    def contains(self, uv: np.ndarray) -> np.ndarray:
+        """(...) bool: pixel ``uv`` (..., 2) lies on the map (not in the header, not outside)."""
+        uv = np.asarray(uv)
+        return ((uv[..., 0] >= 0) & (uv[..., 0] < self.side_px) & (uv[..., 1] >= self.top)
+                & (uv[..., 1] < self.top + self.side_px))
 
 
 def render_bev(
@@ -108,28 +114,32 @@ def render_bev(
 
     # GT under labels; label sources in legend order so colours layer the same way every time.
     named: list[tuple[np.ndarray, str, tuple[int, int, int]]] = []
+    drawn: dict[str, int] = {}
     for fam, boxes, names in layers:
         if len(boxes) == 0:
+            drawn[fam] = 0
             continue
         color, thickness = source_bgr(fam), 2 if fam == GT_SOURCE else 1
         footprint = bev_corners(boxes)  # (K, 4, 2) metres
         corners = view.to_pixel_int(footprint)
-        cv2.polylines(canvas, list(corners), True, color, thickness, cv2.LINE_8)
-        centre = view.to_pixel_int(boxes[:, :2])
-        front = view.to_pixel_int(0.5 * (footprint[:, 0] + footprint[:, 1]))
+        in_map = view.contains(corners).any(axis=1)
+        drawn[fam] = int(in_map.sum())
+        cv2.polylines(canvas, list(corners[in_map]), True, color, thickness, cv2.LINE_8)
+        centre = view.to_pixel_int(boxes[in_map, :2])
+        front = view.to_pixel_int(0.5 * (footprint[in_map, 0] + footprint[in_map, 1]))
         for c, f in zip(centre, front):
             cv2.line(canvas, (int(c[0]), int(c[1])), (int(f[0]), int(f[1])), color, thickness, cv2.LINE_8)
-        named.extend((corners[k], str(names[k]), color) for k in range(len(boxes)) if names[k])
-    # Class names last, so no box edge crosses a name.
+        named.extend((corners[k], str(names[k]), color) for k in np.flatnonzero(in_map) if names[k])
+    # Class names last, so no box edge crosses a name; decluttered (see LabelPlacer).
     if show_names:
+        placer = LabelPlacer(canvas, 0.35, (0, view.top, side, view.top + side))
         for corner_px, name, color in named:
             top = corner_px[np.argmin(corner_px[:, 1])]
-            if 0 <= top[0] < side and view.top <= top[1] < view.top + side:
-                put_label(canvas, name, (top[0] + 3, top[1] - 4), color, scale=0.35)
+            placer.place(name, (top[0] + 3, top[1] - 4), color)
 
-    legend = legend_entries({fam: len(boxes) for fam, boxes, _ in layers})
+    legend = legend_entries(drawn)
     caption = title or "BEV"
-    caption += f"  |  +x up, +y left, rings every {RING_STEP_M:g} m"
+    caption += f"  |  +x up, +y left, rings every {RING_STEP_M:g} m  (boxes in view)"
     canvas[: view.top] = header(side, caption, legend)
     return write_png(out_png, canvas)
 
@@ -164,6 +174,15 @@ def _draw_points(canvas: np.ndarray, view: BevView, points: np.ndarray, where: P
     canvas[uv[ok][order, 1], uv[ok][order, 0]] = shade[order, None]
 
 
+def ego_arrow(view: BevView, lidar2ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel ``(base, tip)`` of the ego's forward arrow: along ego +x (the vehicle's forward axis),
+    seen in the lidar frame through ``lidar2ego`` (nuScenes LIDAR_TOP: lidar +y; KITTI: +x)."""
+    l = EGO_SIZE_M[0]
+    ends = transform_points(np.array([[l / 2 - 0.5, 0, 0], [l / 2 + 1.5, 0, 0]]), np.linalg.inv(lidar2ego))
+    base, tip = view.to_pixel_int(ends[:, :2])
+    return base, tip
+
+
 def _draw_ego(canvas: np.ndarray, view: BevView, lidar2ego: np.ndarray) -> None:
     """Ego footprint centred on the ego origin, pointing along ego +x, in the lidar frame."""
     ego2lidar = np.linalg.inv(lidar2ego)
@@ -173,5 +192,5 @@ def _draw_ego(canvas: np.ndarray, view: BevView, lidar2ego: np.ndarray) -> None:
     color = rgb_to_bgr(EGO_RGB)
     cv2.fillPoly(canvas, list(corners), (60, 60, 60))
     cv2.polylines(canvas, list(corners), True, color, 1, cv2.LINE_8)
-    base, tip = view.to_pixel_int(transform_points(np.array([[l / 2 - 0.5, 0, 0], [l / 2 + 1.5, 0, 0]]), ego2lidar)[:, :2])
+    base, tip = ego_arrow(view, lidar2ego)
     cv2.arrowedLine(canvas, (int(base[0]), int(base[1])), (int(tip[0]), int(tip[1])), color, 2, cv2.LINE_AA, tipLength=0.4)

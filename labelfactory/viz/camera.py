@@ -23,15 +23,17 @@ from labelfactory.imageio import read_image
 from labelfactory.viz.colors import GT_SOURCE, source_bgr
 from labelfactory.viz.draw import (
     HEADER_LINE_PX,
+    LabelPlacer,
     box_layer,
     clip_segments_to_rect,
     header,
     legend_entries,
-    put_label,
     source_layers,
     write_png,
 )
 
+#: Narrowest camera PNG of ``labelfactory viz`` (pixels of the image part; ``render_frame``'s default).
+MIN_WIDTH_PX = 640
 #: Rows of the title/legend strip stacked above each camera image.
 CAMERA_HEADER_PX = 2 * HEADER_LINE_PX
 #: Wireframe segments: the 12 box edges plus the two diagonals of the front face (corners 0, 1, 4, 5).
@@ -99,14 +101,17 @@ def render_cameras(
     gt_classes=None,
     scale: float = 1.0,
     cameras: list[str] | None = None,
+    min_width: int = 0,
 ) -> list[Path]:
     """One PNG per camera of ``frame`` with ``boxes`` (N, 7) projected, and GT when given.
 
     ``classes`` (N,) names and ``sources`` (N,) source strings colour and name the boxes;
     ``gt_boxes`` (G, 7) are drawn in the GT colour, named by ``gt_classes`` (G,) when given.
     Images are read from ``frame.cameras[i].image_path`` with OpenCV and must have the
-    calibrated size. ``scale`` resizes the output (e.g. 0.5 for a quick-scroll folder);
-    ``cameras`` restricts to those names. Files are ``<out_dir>/<frame_id>_<camera>.png``.
+    calibrated size. ``scale`` resizes the output (e.g. 0.5 for a quick-scroll folder), but
+    never below ``min_width`` pixels of width (nor above the image's own size for that reason);
+    ``cameras`` restricts to those names. Names are decluttered (:class:`LabelPlacer`); the
+    legend counts the boxes drawn. Files are ``<out_dir>/<frame_id>_<camera>.png``.
     """
     out_dir = Path(out_dir)
     where = f"frame {frame.frame_id}"
@@ -120,8 +125,9 @@ def render_cameras(
     stem = re.sub(r"[^A-Za-z0-9._-]+", "_", frame.frame_id)
     out = []
     for cam in wanted:
-        img = _read_image(cam, frame.frame_id, scale)
-        K = np.diag([scale, scale, 1.0]) @ cam.K
+        s = max(scale, min(float(min_width) / cam.width, 4.0)) if cam.width > 0 else scale
+        img = _read_image(cam, frame.frame_id, s)
+        K = np.diag([s, s, 1.0]) @ cam.K
         h, w = img.shape[:2]
         counts: Counter[str] = Counter()
         names: list[tuple[np.ndarray, str, tuple[int, int, int]]] = []
@@ -137,8 +143,9 @@ def render_cameras(
                     cv2.line(img, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), color, thickness, cv2.LINE_8)
                 if layer_names[k]:
                     names.append((np.concatenate([pa_, pb_]), str(layer_names[k]), color))
+        placer = LabelPlacer(img, 0.5)
         for pts, name, color in names:
-            put_label(img, name, (int(pts[:, 0].min()), max(int(pts[:, 1].min()) - 4, 12)), color, scale=0.5)
+            placer.place(name, (int(pts[:, 0].min()), max(int(pts[:, 1].min()) - 4, 12)), color)
         legend = legend_entries({fam: counts[fam] for fam, _, _ in layers})
         title = f"{frame.frame_id}  {cam.name}  (boxes in view)"
         png = np.vstack([header(w, title, legend), img])

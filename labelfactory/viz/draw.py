@@ -29,6 +29,48 @@ def put_label(img: np.ndarray, text: str, org: tuple[int, int], color: tuple[int
     cv2.putText(img, text, org, FONT, scale, color, 1, cv2.LINE_AA)
 
 
+class LabelPlacer:
+    """Writes box names onto ``img`` without overprinting one another.
+
+    Each name goes to the first free spot near its anchor (the spot at the anchor, then one or
+    more text lines above or below it, also shifted left by the text's width); a spot is free
+    when its rectangle lies inside ``bounds`` ``(u0, v0, u1, v1)`` pixels and overlaps no name
+    placed before. A name moved off its anchor gets a thin leader line back to it. A name with no
+    free spot is not written (the box itself is drawn) and counted in ``skipped``.
+    """
+
+    def __init__(self, img: np.ndarray, scale: float, bounds: tuple[int, int, int, int] | None = None):
+        self.img, self.scale = img, scale
+        self.bounds = bounds or (0, 0, img.shape[1], img.shape[0])
+        self.placed: list[tuple[int, int, int, int]] = []
+        self.skipped = 0
+
+    def _free(self, r: tuple[int, int, int, int]) -> bool:
+        u0, v0, u1, v1 = self.bounds
+        if r[0] < u0 or r[1] < v0 or r[2] > u1 or r[3] > v1:
+            return False
+        return all(r[2] <= q[0] or q[2] <= r[0] or r[3] <= q[1] or q[3] <= r[1] for q in self.placed)
+
+    def place(self, text: str, anchor: tuple[int, int], color: tuple[int, int, int]) -> bool:
+        """Write ``text`` with its baseline-left near ``anchor`` (u, v); False when left out."""
+        (tw, th), base = cv2.getTextSize(text, FONT, self.scale, 1)
+        step = th + base + 3
+        au, av = int(anchor[0]), int(anchor[1])
+        for k in range(4):
+            for dv in ((0,) if k == 0 else (-k * step, k * step)):
+                for du in (0, -tw):
+                    u, v = au + du, av + dv
+                    rect = (u - 1, v - th - 2, u + tw + 1, v + base + 1)
+                    if self._free(rect):
+                        self.placed.append(rect)
+                        if dv or du:
+                            cv2.line(self.img, (au, av), (u + (tw if du else 0), v - th // 2), color, 1, cv2.LINE_AA)
+                        put_label(self.img, text, (u, v), color, scale=self.scale)
+                        return True
+        self.skipped += 1
+        return False
+
+
 def header(width: int, title: str, legend: list[tuple[str, str]]) -> np.ndarray:
     """A white strip with ``title`` on the first line and a legend on the second.
 

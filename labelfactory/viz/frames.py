@@ -20,7 +20,7 @@ from labelfactory.errors import SchemaError
 from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.schemas.codecs import box_array
 from labelfactory.viz.bev import render_bev
-from labelfactory.viz.camera import render_cameras
+from labelfactory.viz.camera import MIN_WIDTH_PX, render_cameras
 
 
 def table_boxes(
@@ -66,13 +66,15 @@ def render_frame(
     range_m: float = 60.0,
     px_per_m: float = 8.0,
     camera_scale: float = 0.5,
+    min_camera_width: int = MIN_WIDTH_PX,
     default_source: str = "",
     title: str = "",
 ) -> list[Path]:
     """Write ``<frame_id>_bev.png`` and (when ``cameras``) one PNG per camera for one frame.
 
     ``labels``: a label/proposal table (rows of other frames are ignored) or None for GT only.
-    GT comes from ``frame.gt``. Returns the written paths, BEV first.
+    GT comes from ``frame.gt``. Camera PNGs are ``camera_scale`` times the image size, at least
+    ``min_camera_width`` pixels wide. Returns the written paths, BEV first.
     """
     out_dir = Path(out_dir)
     rows = frame_rows(labels, frame.frame_id)
@@ -89,7 +91,7 @@ def render_frame(
     paths = [bev]
     if cameras and frame.cameras:
         paths += render_cameras(frame, boxes, classes, sources, out_dir, gt_boxes=frame.gt.boxes,
-                                gt_classes=frame.gt.classes, scale=camera_scale)
+                                gt_classes=frame.gt.classes, scale=camera_scale, min_width=min_camera_width)
     return paths
 
 
