@@ -2,22 +2,29 @@
 
 One row per frame (schemas.FRAMES): ids, sensor file paths, calibration, poses and GT boxes in the
 box convention. Every frame is validated here (points readable and finite, at least one camera,
-images present) so later stages can trust the index.
+images present) so later stages can trust the index. Points farther than the LiDAR format's
+``max_range`` are corrupt returns: every reader drops them (``num_points`` counts the rest) and
+ingest logs a warning per frame with their count.
 """
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import cv2
 import pyarrow as pa
 
 from labelfactory.config import Section
+from labelfactory.data.frame import read_points
+from labelfactory.data.lidar import lidar_format
 from labelfactory.data.rows import frame_to_row, frames_table
 from labelfactory.errors import DataError
 from labelfactory.imageio import read_image
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import FRAMES
+
+log = logging.getLogger(__name__)
 
 
 class IngestConfig(Section):
@@ -42,7 +49,10 @@ def _check_image(cam) -> None:
 def run_frame(ctx: FrameContext[IngestConfig]) -> pa.Table:
     frame = ctx.frame
     cfg = ctx.cfg
-    points = frame.points()  # validates shape and finiteness, names the file
+    points, dropped = read_points(frame.lidar_path, frame.lidar_format)  # validates shape and finiteness, names the file
+    if dropped:
+        log.warning("%s: frame %s: %d of %d points lie farther than %g m from the sensor and are dropped", frame.lidar_path,
+                    frame.frame_id, dropped, dropped + points.shape[0], lidar_format(frame.lidar_format).max_range)
     if cfg.require_cameras and not frame.cameras:
         raise DataError("frame has no cameras", where=f"frame {frame.frame_id}",
                         fix="check the dataset's camera calibration, or set ingest.require_cameras=false")

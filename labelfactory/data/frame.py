@@ -1,7 +1,8 @@
 """The one in-memory frame model every adapter produces and every stage consumes.
 
 A :class:`Frame` references its sensor files by path; points are loaded on demand with
-:func:`load_points` and validated (shape, finiteness) with a message naming the file.
+:func:`load_points` and validated (shape, finiteness) with a message naming the file; points
+beyond the format's ``max_range`` are dropped there (:func:`read_points` also counts them).
 """
 
 from __future__ import annotations
@@ -117,10 +118,20 @@ class Frame:
 
 
 def load_points(path: str | Path, fmt: str) -> np.ndarray:
-    """Read and validate a LiDAR file. Returns (P, C) float32, C = the format's ``dims``.
+    """Read and validate a LiDAR file. Returns (P, C) float32, C = the format's ``dims``: the
+    points of :func:`read_points`."""
+    return read_points(path, fmt)[0]
+
+
+def read_points(path: str | Path, fmt: str) -> tuple[np.ndarray, int]:
+    """Read and validate a LiDAR file: ``(points (P, C) float32, dropped)``, C = the format's
+    ``dims``, ``dropped`` the number of points farther than the format's ``max_range`` (metres,
+    Euclidean from the sensor origin), which are left out (the others keep their order; the
+    array is the file's own when none is dropped).
 
     Raises :class:`DataError` naming the file when the format is unknown, or the file is missing,
-    truncated (size not a multiple of the point record), empty, or holds NaN/inf coordinates.
+    truncated (size not a multiple of the point record), empty, holds NaN/inf coordinates or
+    intensities, or has no point within ``max_range``.
     """
     path = Path(path)
     pts = (spec := lidar_format(fmt, where=path)).read(path, spec)
@@ -133,4 +144,11 @@ def load_points(path: str | Path, fmt: str) -> np.ndarray:
             where=path,
             fix="clean the sweep (drop non-finite points) or drop the frame",
         )
-    return pts
+    xyz = pts[:, :3].astype(np.float64)  # float32 squares of corrupt values (1e30) would overflow
+    far = np.einsum("ij,ij->i", xyz, xyz) > spec.max_range ** 2
+    if not far.any():
+        return pts, 0
+    if far.all():
+        raise DataError(f"all {pts.shape[0]} points lie farther than {spec.max_range:g} m from the sensor", where=path,
+                        fix="check the sweep's units (metres) and format, or drop the frame")
+    return pts[~far], int(far.sum())

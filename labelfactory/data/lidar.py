@@ -2,9 +2,10 @@
 
 A record owns everything the pipeline needs to know about a format: how many values a point
 has, how its intensity maps to ``[0, 1]`` (``intensity_scale``, used by the models' point
-encoders) and the reader that turns a file into a ``(P, dims)`` float32 array. A new format
-(e.g. a Feather sweep) is one more :func:`register_lidar_format` call with its own reader.
-The common checks (no points, NaN/inf) stay in :func:`labelfactory.data.frame.load_points`.
+encoders), the farthest plausible return (``max_range``) and the reader that turns a file into a
+``(P, dims)`` float32 array. A new format (e.g. a Feather sweep) is one more
+:func:`register_lidar_format` call with its own reader. The common checks (no points, NaN/inf,
+points beyond ``max_range`` dropped and counted) stay in :func:`labelfactory.data.frame.read_points`.
 """
 
 from __future__ import annotations
@@ -17,6 +18,10 @@ import numpy as np
 
 from labelfactory.errors import DataError
 
+#: metres; no return of a vehicle LiDAR lies this far from the sensor (nuScenes and KITTI sweeps
+#: reach about 100-120 m), so a point beyond it is a corrupt value, not a measurement.
+DEFAULT_MAX_RANGE = 1000.0
+
 
 @dataclass(frozen=True)
 class LidarFormat:
@@ -25,7 +30,8 @@ class LidarFormat:
     ``dims``: float values per point, the first four ``x, y, z`` (metres, lidar frame) and
     intensity. ``intensity_scale``: factor that maps the raw intensity into ``[0, 1]``.
     ``read(path, fmt)``: the points, ``(P, dims)`` float32; raises :class:`DataError` naming
-    the file when it is missing, unreadable or not whole point records.
+    the file when it is missing, unreadable or not whole point records. ``max_range``: metres
+    from the sensor origin beyond which a point is a corrupt return (dropped at load, counted).
     """
 
     name: str
@@ -33,6 +39,7 @@ class LidarFormat:
     intensity_scale: float
     read: Callable[[Path, "LidarFormat"], np.ndarray]
     description: str = ""
+    max_range: float = DEFAULT_MAX_RANGE
 
     @property
     def record_bytes(self) -> int:
