@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -36,9 +38,13 @@ def test_golden_covers_every_registered_stage():
 
 
 def _module_file(name: str) -> str:
+    """The file that declares stage ``name`` (the module whose ``STAGE`` it is)."""
     stage = all_stages()[name]
-    module = (stage.run_frame or stage.fit).__module__
-    return "stages/" + module.rsplit(".", 1)[-1] + ".py"
+    module = next((m for m in list(sys.modules.values()) if getattr(m, "STAGE", None) is stage), None)
+    if module is None or not module.__file__:
+        return f"the module of stage {name}"
+    path = Path(module.__file__)
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
 
 
 @pytest.mark.parametrize("name", list(all_stages()))
