@@ -6,12 +6,12 @@
 module owns the fixed run and the digest; the test and this script share it.
 
 The fixed run: a synthetic dataset (:data:`DATASET`: 8 frames, 2 scenes, 160x90, seed 5),
-shards of 4 frames, every registered stage through ``predict`` with tiny teacher/student
-models trained for a few steps and low score floors so every source of the pool has rows
-(:func:`fixed_config`), torch on one thread. About half a
-minute on 2 cores.
+shards of 4 frames, every registered stage with tiny teacher/student models trained for a few
+steps and low score floors so every source of the pool has rows (:func:`fixed_config`), torch
+on one thread. About half a minute on 2 cores.
 
-The digest of a map stage is the sha256 of its rows in shard order, canonicalised: floats
+The digest of a stage that writes Parquet shards (map and scene stages) is the sha256 of its
+rows in shard order, canonicalised: floats
 rounded to :data:`DECIMALS` decimals (float32 columns are rounded from their float64 value),
 NaN as ``"nan"``, the dataset root and run directory replaced by placeholders (the ingest rows
 hold sensor paths), plus the column names and types (not the field metadata). The digest of a
