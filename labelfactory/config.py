@@ -54,6 +54,11 @@ class RunSection(Section):
     retries: int = 1
     #: "fail": stop at the first failing frame; "skip": record it in _failures.parquet and go on.
     on_error: Literal["fail", "skip"] = "fail"
+    #: how a frame's sensor files join its fingerprint: "stat" (path, size, mtime: fast) or
+    #: "content" (also the sha256 of their bytes, read once per process; catches a same-size edit
+    #: with the mtime restored). See :mod:`labelfactory.data.checks`. Left out of the dumped
+    #: config at its default.
+    fingerprint: Literal["stat", "content"] = Field("stat", exclude_if=lambda v: v == "stat")
 
     @model_validator(mode="after")
     def _default_dir(self):

@@ -3,16 +3,31 @@
 Camera selection, frame-id uniqueness, content fingerprints, a cheap LiDAR file-size check and a
 header-only image-size reader. Every failure is a :class:`~labelfactory.errors.DataError` or
 :class:`~labelfactory.errors.ConfigError` naming the file (or key) and the fix.
+
+Fingerprints (``run.fingerprint``, set for a planning pass with :func:`fingerprint_mode`):
+
+* ``"stat"`` (default): each sensor file's path, size and mtime. Fast (one ``stat`` per file),
+  but an in-place edit that keeps the size and restores the mtime goes unnoticed.
+* ``"content"``: also the sha256 of each file's bytes. Catches any edit, at the cost of reading
+  every sensor file once per process; the digest is cached by path, size, mtime, ctime and inode
+  (ctime changes on every write and cannot be set back, so an edit with the mtime restored is
+  hashed again).
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import hashlib
 import json
 import os
 import struct
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Iterator, Literal
+
+FingerprintMode = Literal["stat", "content"]
+_MODE: contextvars.ContextVar[str] = contextvars.ContextVar("labelfactory_fingerprint_mode", default="stat")
+_CONTENT: dict[tuple, str] = {}
 
 import numpy as np
 
@@ -44,21 +59,48 @@ def check_unique(frame_ids: list[str], where: str | Path) -> list[str]:
     return frame_ids
 
 
+@contextlib.contextmanager
+def fingerprint_mode(mode: FingerprintMode) -> Iterator[None]:
+    """Within the block, :func:`fingerprint_of` works in ``mode`` (see the module docstring)."""
+    token = _MODE.set(mode)
+    try:
+        yield
+    finally:
+        _MODE.reset(token)
+
+
 def fingerprint_of(name: str, records: object, files: Iterable[str | Path]) -> str:
-    """sha256 hex over an adapter name, JSON-able ``records`` and each file's path, size and mtime.
+    """sha256 hex over an adapter name, JSON-able ``records`` and each file's path, size and mtime
+    (and, in ``"content"`` mode, the sha256 of its bytes).
 
     Missing files hash as size -1 (so :meth:`Adapter.load` reports them; fingerprinting never raises).
     """
+    content = _MODE.get() == "content"
     h = hashlib.sha256(name.encode())
     h.update(json.dumps(records, sort_keys=True, default=_json_default).encode())
     for f in files:
         try:
             st = os.stat(f)
             ident = (str(f), st.st_size, st.st_mtime_ns)
+            if content:
+                ident += (content_digest(f, st),)
         except OSError:
             ident = (str(f), -1, -1)
         h.update(repr(ident).encode())
     return h.hexdigest()
+
+
+def content_digest(path: str | Path, st: os.stat_result | None = None) -> str:
+    """sha256 hex of the file's bytes, cached per process by path, size, mtime, ctime and inode."""
+    st = st or os.stat(path)
+    key = (str(path), st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino)
+    if key not in _CONTENT:
+        h = hashlib.sha256()
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        _CONTENT[key] = h.hexdigest()
+    return _CONTENT[key]
 
 
 def _json_default(obj: object) -> object:

@@ -18,6 +18,7 @@ from typing import Callable
 import pyarrow.parquet as pq
 
 from labelfactory.config import canonical_hash, stage_config_hash
+from labelfactory.data.checks import fingerprint_mode
 from labelfactory.errors import LabelFactoryError
 from labelfactory.runtime.dag import Dag
 from labelfactory.runtime.stage import Stage
@@ -93,7 +94,9 @@ class Planner:
         out = []
         for i in range(0, len(frame_ids), size):
             frames = frame_ids[i : i + size]
-            key = ShardKey(stage.version, cfg_hash, {"dataset": canonical_hash([adapter.fingerprint(f) for f in frames])})
+            with fingerprint_mode(self.config.run.fingerprint):
+                prints = [adapter.fingerprint(f) for f in frames]
+            key = ShardKey(stage.version, cfg_hash, {"dataset": canonical_hash(prints)})
             name = shard_name(i // size)
             fresh, reason = self.store.shard_is_fresh(stage.name, name, key, frames)
             out.append(ShardPlan(name, frames, key, fresh, reason))
