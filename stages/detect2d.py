@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import pyarrow as pa
-from pydantic import Field, create_model
+from pydantic import Field, create_model, model_validator
 
 from labelfactory.classes import CLASSES
 from labelfactory.config import Section
@@ -35,8 +35,9 @@ class Detect2DKeys(Section):
 
     #: a registered backend name (:data:`Detect2DConfig` narrows it to the registered names).
     backend: str = "simulated"
-    #: per camera and class NMS IoU threshold (>= 1 disables NMS).
-    nms_iou: float = Field(0.5, ge=0.0, le=1.0)
+    #: per camera and class NMS IoU threshold (>= 1 disables NMS); unset: 0.5, but 1.0 (no NMS) for
+    #: the ``file`` backend, whose imported detections have had their detector's own NMS.
+    nms_iou: float | None = Field(None, ge=0.0, le=1.0)
     #: detections scoring below this are dropped.
     min_score: float = Field(0.1, ge=0.0, le=1.0)
     #: OWL queries: one per (class, template); ``{name}`` is the humanised class name.
@@ -45,6 +46,12 @@ class Detect2DKeys(Section):
     caption_template: str = "a {name}"
     #: class -> words used in prompts instead of the humanised class name (e.g. pedestrian: person).
     prompt_names: dict[str, str] = {}
+
+    @model_validator(mode="after")
+    def _backend_nms_default(self):
+        if self.nms_iou is None:
+            self.nms_iou = 1.0 if self.backend == "file" else 0.5
+        return self
 
 
 #: The detect2d section: ``backend`` (a registered name) and one sub-table per backend with options.
