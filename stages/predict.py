@@ -10,32 +10,37 @@ from __future__ import annotations
 import pyarrow as pa
 from pydantic import Field
 
-from labelfactory.config import Section
 from labelfactory.models import InputSpec, collate, detect, make_sample
 from labelfactory.models.checkpoint import load_artifact
+from labelfactory.models.device import TorchSection, autocast, gpu_resources
+from labelfactory.models.inference import model_device
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import LABELS
 from labelfactory.schemas.codecs import labels_table
 
 
-class PredictConfig(Section):
+class PredictConfig(TorchSection):
+    """``score_threshold``: the decoding threshold; ``device`` / ``precision``: where the student
+    runs (:mod:`labelfactory.models.device`)."""
+
     score_threshold: float = Field(default=0.05, ge=0.0, le=1.0)
 
 
 def setup(cfg: PredictConfig, config, artifacts):
-    student = load_artifact(artifacts, "student", "student")
+    student = load_artifact(artifacts, "student", "student").to(cfg.torch_device("predict"))
     return student, InputSpec.for_student(student.cfg)
 
 
 def run_frame(ctx: FrameContext[PredictConfig]) -> pa.Table:
     student, spec = ctx.state
-    det = detect(student, collate([make_sample(ctx.frame, spec)]), score_threshold=ctx.cfg.score_threshold)[0]
+    with autocast(model_device(student), ctx.cfg.precision):
+        det = detect(student, collate([make_sample(ctx.frame, spec)]), score_threshold=ctx.cfg.score_threshold)[0]
     return labels_table(ctx.frame_id, det.boxes, det.class_names, det.scores, "student",
                         [f"student:{ctx.frame_id}:{k}" for k in range(len(det))], [[] for _ in range(len(det))],
                         velocity=det.velocity)
 
 
-# torch: runs on GPU workers when the cluster has them, anywhere otherwise
 STAGE = Stage(name="predict", version="1", kind="map", config_type=PredictConfig, inputs=("ingest", "student"),
-              schema=LABELS, run_frame=run_frame, setup=setup, resources={"GPU": 1},
+              schema=LABELS, run_frame=run_frame, setup=setup,
+              resources_for=lambda cfg: gpu_resources(cfg.device),  # a GPU worker unless device = "cpu"
               description="student inference on every frame")

@@ -30,16 +30,20 @@ import pyarrow as pa
 from pydantic import Field
 
 from labelfactory.classes import CLASS_INDEX, CLASSES
-from labelfactory.config import Section
 from labelfactory.boxes import Boxes
 from labelfactory.models import InputSpec, collate, make_local_queries, make_sample, predict
 from labelfactory.models.checkpoint import load_artifact
+from labelfactory.models.device import TorchSection, autocast, gpu_resources
+from labelfactory.models.inference import model_device
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import LABELS
 from labelfactory.schemas.codecs import labels_table, read_boxes
 
 
-class RefineConfig(Section):
+class RefineConfig(TorchSection):
+    """How the teacher's boxes become rows (module doc); ``device`` / ``precision``: where and at
+    which precision the teacher runs (:mod:`labelfactory.models.device`)."""
+
     local_class: Literal["gbs", "teacher"] = "gbs"
     local_score: Literal["gbs", "teacher", "geometric"] = "gbs"
     global_top_k: int = Field(default=50, ge=0)
@@ -47,7 +51,7 @@ class RefineConfig(Section):
 
 
 def setup(cfg: RefineConfig, config, artifacts):
-    teacher = load_artifact(artifacts, "teacher", "teacher")
+    teacher = load_artifact(artifacts, "teacher", "teacher").to(cfg.torch_device("refine"))
     unseen = np.array([CLASS_INDEX[c] for c in config.classes.split_obj().unseen], dtype=np.int64)
     return teacher, InputSpec.for_teacher(teacher.cfg), unseen
 
@@ -87,7 +91,8 @@ def run_frame(ctx: FrameContext) -> pa.Table:
     cfg: RefineConfig = ctx.cfg
     teacher, spec, unseen = ctx.state
     proposals = read_boxes(ctx.inputs["gbs"], source="gbs")
-    pred = teacher_pass(teacher, spec, ctx.frame, proposals)  # only the unseen-class rows are written
+    with autocast(model_device(teacher), cfg.precision):
+        pred = teacher_pass(teacher, spec, ctx.frame, proposals)  # only the unseen-class rows are written
     parts = [global_rows(ctx.frame_id, pred.detections, unseen, cfg)]
     is_unseen = np.isin(proposals.classes, [CLASSES[i] for i in unseen])
     if is_unseen.any():
@@ -104,6 +109,6 @@ STAGE = Stage(
     schema=LABELS,
     run_frame=run_frame,
     setup=setup,
-    resources={"GPU": 1},  # torch: runs on GPU workers when the cluster has them, anywhere otherwise
+    resources_for=lambda cfg: gpu_resources(cfg.device),  # a GPU worker unless device = "cpu"
     description="frozen teacher: locally rectified unseen GBS boxes + global unseen detections",
 )

@@ -24,13 +24,14 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from labelfactory.config import Section, canonical_hash
+from labelfactory.config import canonical_hash
 from labelfactory.data.frame import Frame
 from labelfactory.errors import StageError
 from labelfactory.boxes import Boxes
 from labelfactory.label_policy import is_train_frame, pseudo_labels, seen_gt, tables_by_frame
 from labelfactory.models import HeatmapProposals, InputSpec, StudentConfig, TrainConfig, make_sample
 from labelfactory.models.checkpoint import save_artifact
+from labelfactory.models.device import TorchSection, gpu_resources
 from labelfactory.models.history import history_summary
 from labelfactory.models.train import fit_items
 from labelfactory.runtime.stage import FitContext, Stage
@@ -45,7 +46,9 @@ class StudentTrainConfig(TrainConfig):
     checkpoint_every: int = 100
 
 
-class StudentStageConfig(Section):
+class StudentStageConfig(TorchSection):
+    """The student's training: ``device`` / ``precision`` as :mod:`labelfactory.models.device` says."""
+
     model: StudentConfig = StudentConfig()
     train: StudentTrainConfig = StudentTrainConfig()
     labels: Literal["seen_gt", "gbs", "pool"] = "pool"
@@ -102,7 +105,8 @@ def fit(ctx: FitContext) -> None:
     model, schedule, log = fit_items(
         mcfg, items,
         lambda it: make_sample(it.frame, spec, it.boxes, it.classes, velocity=it.velocity, teacher_proposals=it.teacher),
-        frames_per_batch=cfg.frames_per_batch, train_cfg=cfg.train, epochs=cfg.epochs, seed=cfg.seed, work_dir=ctx.work_dir)
+        frames_per_batch=cfg.frames_per_batch, train_cfg=cfg.train, epochs=cfg.epochs, seed=cfg.seed, work_dir=ctx.work_dir,
+        device=cfg.torch_device("student"), precision=cfg.precision)
     unseen = set(split.unseen)
     save_artifact(ctx.out_dir, model, {
         "labels": cfg.labels, "hpd": mcfg.hpd.enabled, "seen_classes": list(split.seen), "unseen_classes": list(split.unseen),
@@ -121,6 +125,6 @@ STAGE = Stage(
     inputs=("ingest", "gbs", "fuse", "teacher_heatmaps"),
     fit=fit,
     uses=("classes", "holdout"),
-    resources={"GPU": 1},  # torch: runs on GPU workers when the cluster has them, anywhere otherwise
+    resources_for=lambda cfg: gpu_resources(cfg.device),  # a GPU worker unless device = "cpu"
     description="train the LiDAR CenterPoint student on seen GT + a pseudo-label pool (train scenes)",
 )

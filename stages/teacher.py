@@ -44,6 +44,7 @@ from labelfactory.models import (
 from labelfactory.models.checkpoint import save_artifact
 from labelfactory.models.history import history_summary
 from labelfactory.models.teacher_decode import out_of_fold
+from labelfactory.models.device import TorchSection, gpu_resources
 from labelfactory.models.train import fit_items
 from labelfactory.models.transfer import OutOfFold, TransferCalibration, calibrate
 from labelfactory.runtime.stage import FitContext, Stage
@@ -80,13 +81,15 @@ class LocalJitter(Section):
     flip: float = Field(default=0.25, ge=0.0, le=1.0)
 
 
-class TeacherStageConfig(Section):
+class TeacherStageConfig(TorchSection):
     """``model``/``train``: the network and the loop (``epochs`` passes over the training frames, at
     most ``train.steps`` steps; 0 = exactly ``train.steps``). ``pseudo_min_score``: unseen GBS
     proposals at or above it join the global targets (0.2: on a separate development dataset,
     synthetic seed 5, unseen proposals under 0.2 were 1-19 % correct at 2 m, above it 52-73 %).
     ``max_seen_overlap``: pseudo labels with a larger BEV IoU with seen GT are dropped.
-    ``min_gt_points``: seen GT needs this many LiDAR points to be a global target."""
+    ``min_gt_points``: seen GT needs this many LiDAR points to be a global target. ``device`` /
+    ``precision``: where training (and the probes' calibration) runs, and its autocast
+    (:mod:`labelfactory.models.device`)."""
 
     model: TeacherConfig = TeacherConfig()
     train: TeacherTrainConfig = TeacherTrainConfig()
@@ -183,7 +186,8 @@ def fit(ctx: FitContext) -> None:
     items = training_items(ctx, cfg)
     model, schedule, log = fit_items(
         mcfg, items, lambda it: make_sample(it.frame, spec, it.boxes, it.classes, local=it.local),
-        frames_per_batch=cfg.frames_per_batch, train_cfg=cfg.train, epochs=cfg.epochs, seed=cfg.seed, work_dir=ctx.work_dir)
+        frames_per_batch=cfg.frames_per_batch, train_cfg=cfg.train, epochs=cfg.epochs, seed=cfg.seed, work_dir=ctx.work_dir,
+        device=cfg.torch_device("teacher"), precision=cfg.precision)
     calibration = transfer_calibration(model, items, lambda it: make_sample(it.frame, spec, local=it.local),
                                        cfg.frames_per_batch)
     if calibration is not None:
@@ -220,6 +224,6 @@ STAGE = Stage(
     inputs=("ingest", "gbs", "match"),
     fit=fit,
     uses=("classes", "holdout"),
-    resources={"GPU": 1},  # torch: runs on GPU workers when the cluster has them, anywhere otherwise
+    resources_for=lambda cfg: gpu_resources(cfg.device),  # a GPU worker unless device = "cpu"
     description="train the BEVOpen3D teacher on seen GT + unseen GBS pseudo labels (train scenes)",
 )

@@ -13,33 +13,36 @@ from __future__ import annotations
 import pyarrow as pa
 from pydantic import Field
 
-from labelfactory.config import Section
 from labelfactory.models import InputSpec, collate, make_sample, predict
 from labelfactory.models.checkpoint import load_artifact
+from labelfactory.models.device import TorchSection, autocast, gpu_resources
+from labelfactory.models.inference import model_device
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import HEATMAP_PROPOSALS
 
 
-class TeacherHeatmapsConfig(Section):
-    """``k``: proposals per frame (HPD's K); ``min_score``: drop peaks at or below this confidence."""
+class TeacherHeatmapsConfig(TorchSection):
+    """``k``: proposals per frame (HPD's K); ``min_score``: drop peaks at or below this confidence;
+    ``device`` / ``precision``: where the teacher runs (:mod:`labelfactory.models.device`)."""
 
     k: int = Field(default=100, ge=1)
     min_score: float = Field(default=0.0, ge=0.0, le=1.0)
 
 
 def setup(cfg: TeacherHeatmapsConfig, config, artifacts):
-    teacher = load_artifact(artifacts, "teacher", "teacher")
+    teacher = load_artifact(artifacts, "teacher", "teacher").to(cfg.torch_device("teacher_heatmaps"))
     return teacher, InputSpec.for_teacher(teacher.cfg)
 
 
 def run_frame(ctx: FrameContext[TeacherHeatmapsConfig]) -> pa.Table:
     cfg = ctx.cfg
     teacher, spec = ctx.state
-    pred = predict(teacher, collate([make_sample(ctx.frame, spec)]), num_proposals=cfg.k)[0]
+    with autocast(model_device(teacher), cfg.precision):
+        pred = predict(teacher, collate([make_sample(ctx.frame, spec)]), num_proposals=cfg.k)[0]
     return pred.proposals.to_table(ctx.frame_id, cfg.min_score)
 
 
-# torch: runs on GPU workers when the cluster has them, anywhere otherwise
 STAGE = Stage(name="teacher_heatmaps", version="1", kind="map", config_type=TeacherHeatmapsConfig,
               inputs=("ingest", "teacher"), schema=HEATMAP_PROPOSALS, run_frame=run_frame, setup=setup,
-              resources={"GPU": 1}, description="the frozen teacher's top-K heatmap proposals per frame (for HPD)")
+              resources_for=lambda cfg: gpu_resources(cfg.device),  # a GPU worker unless device = "cpu"
+              description="the frozen teacher's top-K heatmap proposals per frame (for HPD)")

@@ -60,6 +60,7 @@ class HFConfig(BaseModel):
     #: Grounding DINO only: probability the best token of the class name needs.
     text_threshold: float = Field(0.25, ge=0.0, le=1.0)
     batch_size: int = Field(6, ge=1, description="camera images per forward pass")
+    #: "cpu", "cuda", "cuda:N" or "auto" (CUDA when present); not "cpu": the stage asks for a GPU worker.
     device: str = "cpu"
 
 
@@ -141,15 +142,9 @@ class HFDetector:
         path, self.model_type, _ = resolve_model(cfg)
         self.name = f"hf:{self.model_type}"
         self.version = model_version(path)
-        try:
-            device = torch.device(cfg.device)
-        except RuntimeError as exc:
-            raise ConfigError(f"bad device {cfg.device!r}: {exc}", where="detect2d.hf.device",
-                              fix="use 'cpu' or 'cuda:0'") from None
-        if device.type == "cuda" and not torch.cuda.is_available():
-            raise ConfigError("CUDA device requested but torch sees no GPU", where="detect2d.hf.device",
-                              fix="set detect2d.hf.device = 'cpu'")
-        self.device = device
+        from labelfactory.models.device import resolve_device
+
+        self.device = device = resolve_device(cfg.device, "detect2d.hf.device")
         try:
             self.processor = transformers.AutoProcessor.from_pretrained(str(path), local_files_only=True)
             self.model = transformers.AutoModelForZeroShotObjectDetection.from_pretrained(
@@ -269,4 +264,11 @@ def external_inputs(section) -> list[str]:
     return [section.hf.model_path] if section.hf.model_path else []
 
 
-BACKEND = Backend("hf", _build, lambda section: metadata(section.hf), HFConfig, external_inputs)
+def resources(section) -> dict[str, float]:
+    """A GPU worker unless ``detect2d.hf.device`` is the CPU."""
+    from labelfactory.models.device import gpu_resources
+
+    return gpu_resources(section.hf.device)
+
+
+BACKEND = Backend("hf", _build, lambda section: metadata(section.hf), HFConfig, external_inputs, resources)

@@ -21,6 +21,10 @@ def _no_inputs(section: Any) -> list[str]:
     return []
 
 
+def _no_resources(section: Any) -> dict[str, float]:
+    return {}
+
+
 @dataclass(frozen=True)
 class Backend:
     """One registered 2D detection backend. Every callable receives the ``detect2d`` section.
@@ -30,6 +34,8 @@ class Backend:
     the backend's shard-metadata entries (``detector``, ``simulated`` and details).
     ``config_type``: the options model of ``[detect2d.<name>]``, None when it has none.
     ``external_inputs(section)``: the files or folders it reads, for freshness checks.
+    ``resources(section)``: the dask worker resources its tasks need (``{"GPU": 1}`` for a model
+    on a GPU).
     """
 
     name: str
@@ -37,6 +43,7 @@ class Backend:
     metadata: Callable[[Any], dict[str, str]]
     config_type: type[BaseModel] | None = None
     external_inputs: Callable[[Any], list[str]] = _no_inputs
+    resources: Callable[[Any], dict[str, float]] = _no_resources
 
 
 def backends() -> dict[str, Backend]:

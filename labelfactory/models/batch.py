@@ -16,7 +16,7 @@ and concatenates points with a ``point_batch`` frame index; boxes stay per-frame
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import cv2
@@ -109,6 +109,21 @@ class Batch:
 
     @property
     def image_size(self) -> tuple[int, int]:
+    def to(self, device: torch.device | str) -> "Batch":
+        """This batch with its tensors (images, cameras, points, teacher proposals) on ``device``, in
+        one copy each; the per-frame numpy targets and local queries stay on the host (the models
+        move what they read of them); a tensor already there is not copied."""
+        device = torch.device(device)
+
+        def move(t: torch.Tensor | None) -> torch.Tensor | None:
+            return None if t is None else t.to(device, non_blocking=True)
+
+        proposals = None if self.teacher_proposals is None else [
+            HeatmapProposals(*(move(v) for v in (p.centers, p.probs, p.labels, p.scores))) for p in self.teacher_proposals]
+        return replace(self, images=move(self.images), intrinsics=move(self.intrinsics), lidar2cam=move(self.lidar2cam),
+                       camera_valid=move(self.camera_valid), points=move(self.points), point_batch=move(self.point_batch),
+                       teacher_proposals=proposals)
+
         """(W, H) of the model's input images."""
         if self.images is None:
             raise ValueError("batch has no images")

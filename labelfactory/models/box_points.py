@@ -67,6 +67,7 @@ def gather_box_points(
     k: int,
     scale: float = 1.5,
     margin: float = 1.0,
+    num_frames: int | None = None,
 ) -> BoxPoints:
     """Points around each box in its normalised frame.
 
@@ -74,6 +75,7 @@ def gather_box_points(
     ``point_batch`` (P,) their frame; ``boxes`` (M, 7) in the box convention and ``batch_index`` (M,)
     their frame. Returns :class:`BoxPoints` with at most ``k`` points per box (features: ``u, v, t``
     = box-frame coordinates over the half extents, intensity, and ``max(|u|-1, |v|-1, 0)``).
+    ``num_frames``: the batch's frame count (None: read the frames of ``batch_index`` off the device).
     """
     m = boxes.shape[0]
     features = points.new_zeros(m, k, POINT_FEATURES)
@@ -83,10 +85,11 @@ def gather_box_points(
     b = boxes.to(points.dtype)
     half = b[:, 3:6] / 2
     window = window_half_extents(b, scale, margin)
-    for f in torch.unique(batch_index).tolist():
+    frames = torch.unique(batch_index).tolist() if num_frames is None else range(num_frames)
+    for f in frames:
         rows = torch.nonzero(batch_index == f).squeeze(1)
         idx = torch.nonzero(point_batch == f).squeeze(1)
-        if idx.numel() == 0:
+        if idx.numel() == 0 or rows.numel() == 0:
             continue
         local = to_box_frame(points[idx], b[rows])  # (Mf, Pf, 3)
         inside = (local.abs() <= window[rows, None, :]).all(dim=-1)

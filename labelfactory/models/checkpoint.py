@@ -61,9 +61,11 @@ def save_torch(obj: dict[str, Any], path: str | Path) -> Path:
 
 
 def save_model(model: Model, path: str | Path) -> Path:
-    """Write ``model`` (kind, config and weights) to ``path`` atomically."""
+    """Write ``model`` (kind, config and weights, as host tensors whatever the model's device) to
+    ``path`` atomically."""
     config = model.cfg.model_dump(mode="json")
-    return save_torch({"format": MODEL_FORMAT, "kind": model.kind, "config": config, "state_dict": model.state_dict()}, path)
+    state = {k: v.cpu() for k, v in model.state_dict().items()}
+    return save_torch({"format": MODEL_FORMAT, "kind": model.kind, "config": config, "state_dict": state}, path)
 
 
 def _read(path: Path) -> dict[str, Any]:

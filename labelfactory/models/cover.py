@@ -106,7 +106,7 @@ def return_extremes(points: torch.Tensor, point_batch: torch.Tensor, boxes: torc
         raise ValueError("the return cover needs the LiDAR points of the batch; build samples with "
                          "InputSpec.for_teacher(cfg) and teacher.local_points > 0")
     ext = ReturnExtremes.no_returns(boxes.shape[0], reaches)
-    b = boxes.to(torch.float64)
+    b = boxes.to(points.device, torch.float64)
     for f in torch.unique(batch_index).tolist():
         idx = torch.nonzero(point_batch == f).squeeze(1)
         if idx.numel() == 0:
@@ -134,9 +134,9 @@ def _chunk_extremes(ext: ReturnExtremes, pts: torch.Tensor, b: torch.Tensor, row
     local, xy, body, near = local[:, cols], xy[:, cols], body[:, cols], near[:, cols]
     z = local[..., 2]
     in_print = body & (xy <= h[..., :2]).all(dim=-1)
-    at = rows.numpy()
-    inside[at] = in_print.sum(dim=1).numpy()
-    top[at] = torch.where(in_print, z, -torch.inf).amax(dim=1).numpy()
+    at = rows.cpu().numpy()
+    inside[at] = in_print.sum(dim=1).cpu().numpy()
+    top[at] = torch.where(in_print, z, -torch.inf).amax(dim=1).cpu().numpy()
     for a in (0, 1):
         across = xy[..., 1 - a] <= h[..., 1 - a]  # beside the box across this axis: not its face's
         c = local[..., a]
@@ -144,8 +144,8 @@ def _chunk_extremes(ext: ReturnExtremes, pts: torch.Tensor, b: torch.Tensor, row
         start_lo = torch.where(in_print, c, torch.inf).amin(dim=1)
         for j, rj in enumerate(reaches):
             cand = near & across & (xy[..., a] <= h[..., a] + rj)
-            hi[at, j, a] = chain_end(torch.where(cand, c, -torch.inf), start_hi).numpy()
-            lo[at, j, a] = -chain_end(torch.where(cand, -c, -torch.inf), -start_lo).numpy()
+            hi[at, j, a] = chain_end(torch.where(cand, c, -torch.inf), start_hi).cpu().numpy()
+            lo[at, j, a] = -chain_end(torch.where(cand, -c, -torch.inf), -start_lo).cpu().numpy()
 
 
 def cover_returns(boxes: np.ndarray, extremes: ReturnExtremes, margin: float, cap: float,

@@ -110,6 +110,11 @@ class CenterTargets:
     code_mask: torch.Tensor
     keep: np.ndarray
 
+    def to(self, device: torch.device) -> "CenterTargets":
+        """These targets with their tensors on ``device`` (built on the host, moved once)."""
+        return CenterTargets(*(t.to(device) for t in (self.heatmap, self.ind, self.labels, self.box_code, self.code_mask)),
+                             self.keep)
+
 
 def build_center_targets(
     boxes: np.ndarray,

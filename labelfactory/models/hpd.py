@@ -44,10 +44,10 @@ class HeatmapProposals:
     def to_numpy(self) -> dict[str, np.ndarray]:
         """Plain arrays (for storage): centers (K, 2) float64, probs (K, C) float32, labels, scores."""
         return {
-            "centers": self.centers.detach().double().numpy(),
-            "probs": self.probs.detach().float().numpy(),
-            "labels": self.labels.detach().numpy().astype(np.int64),
-            "scores": self.scores.detach().float().numpy(),
+            "centers": self.centers.detach().double().cpu().numpy(),
+            "probs": self.probs.detach().float().cpu().numpy(),
+            "labels": self.labels.detach().cpu().numpy().astype(np.int64),
+            "scores": self.scores.detach().float().cpu().numpy(),
         }
 
     @classmethod
@@ -124,6 +124,11 @@ def greedy_match(
 def hpd_loss(
     teacher: list[HeatmapProposals],
     student: list[HeatmapProposals],
+def _host(values: torch.Tensor) -> np.ndarray:
+    """A host array of ``values`` (detached, copied off its device): the greedy match runs on the host."""
+    return values.detach().cpu().numpy()
+
+
     radius: float,
     lambda_prior: float = 1.0,
     lambda_score: float = 1.0,
@@ -135,13 +140,13 @@ def hpd_loss(
     den = 0.0
     matches = 0
     for t, s in zip(teacher, student):
-        ti, si = greedy_match(
-            t.centers.detach().numpy(), t.labels.numpy(), t.scores.detach().numpy(),
-            s.centers.detach().numpy(), s.labels.numpy(), radius,
-        )
+        t_centers, t_labels, t_scores, s_centers, s_labels = (_host(v) for v in (t.centers, t.labels, t.scores, s.centers,
+                                                                                   s.labels))
+        ti, si = greedy_match(t_centers, t_labels, t_scores, s_centers, s_labels, radius)
         if ti.size == 0:
             continue
-        ti_t, si_t = torch.from_numpy(ti), torch.from_numpy(si)
+        ti_host = torch.from_numpy(ti)
+        ti_t, si_t = ti_host.to(s.probs.device), torch.from_numpy(si).to(s.probs.device)
         p_t = t.probs.detach()[ti_t].to(s.probs.dtype)
         p_s = s.probs[si_t]
         c = t.labels[ti_t]
@@ -150,8 +155,8 @@ def hpd_loss(
         score = (p_s.gather(1, c[:, None]) - p_t.gather(1, c[:, None])).abs().squeeze(1)
         term = (w * (lambda_prior * prior + lambda_score * score)).sum()
         num = term if num is None else num + term
-        den += float(w.sum())
+        den += float(torch.from_numpy(t_scores)[ti_host].to(s.probs.dtype).sum())  # = w.sum(), read on the host
         matches += int(ti.size)
     if num is None or den <= 0:
-        return torch.zeros(()), 0
+        return torch.zeros((), device=student[0].probs.device if student else None), 0
     return num / den, matches

@@ -26,7 +26,8 @@ class BoxCells:
 
     def counts(self) -> torch.Tensor:
         """Cells per box, (num_boxes,) int64 (0 for boxes entirely outside the grid)."""
-        return torch.bincount(self.box_index, minlength=self.num_boxes)
+        ones = torch.ones_like(self.box_index)
+        return torch.zeros(self.num_boxes, dtype=torch.int64, device=self.box_index.device).index_add_(0, self.box_index, ones)
 
     def dense(self, grid: BEVGrid) -> torch.Tensor:
         """Dense masks, (num_boxes, H, W) bool."""
@@ -36,10 +37,41 @@ class BoxCells:
         return mask
 
 
-def box_cells(boxes: torch.Tensor, grid: BEVGrid) -> BoxCells:
-    """Cells covered by each box of ``boxes`` (N, >=7) in the box convention (only x, y, l, w, yaw are used)."""
+def _as_boxes(boxes: torch.Tensor) -> torch.Tensor:
     b = torch.as_tensor(boxes, dtype=torch.float64)
-    b = (b[None] if b.ndim == 1 else b)[:, :7]
+    return (b[None] if b.ndim == 1 else b)[:, :7]
+
+
+def _cell_windows(b: torch.Tensor, grid: BEVGrid) -> tuple[torch.Tensor, torch.Tensor]:
+    """The (N, 2) first and last cell (ix, iy) of each box's circumscribed-circle window, clamped to the grid."""
+    H, W = grid.shape
+    origin = b.new_tensor([grid.x_min, grid.y_min])
+    half_diag = 0.5 * torch.hypot(b[:, 3], b[:, 4])
+    lo = torch.floor((b[:, :2] - half_diag[:, None] - origin) / grid.cell).long()
+    hi = torch.floor((b[:, :2] + half_diag[:, None] - origin) / grid.cell).long()
+    lo[:, 0].clamp_(0, W - 1)
+    lo[:, 1].clamp_(0, H - 1)
+    hi[:, 0].clamp_(-1, W - 1)
+    hi[:, 1].clamp_(-1, H - 1)
+    return lo, hi
+
+
+def window_span(boxes: torch.Tensor, grid: BEVGrid) -> int:
+    """The widest cell window of ``boxes`` (a host read: call it on host boxes and pass it to
+    :func:`box_cells` as ``span`` to keep the device pass free of it); 1 for no boxes."""
+    b = _as_boxes(boxes)
+    if b.shape[0] == 0:
+        return 1
+    lo, hi = _cell_windows(b, grid)
+    return int((hi - lo + 1).clamp(min=1).max())
+
+
+def box_cells(boxes: torch.Tensor, grid: BEVGrid, span: int | None = None) -> BoxCells:
+    """Cells covered by each box of ``boxes`` (N, >=7) in the box convention (only x, y, l, w, yaw are used).
+
+    ``span``: at least the widest window of the boxes (:func:`window_span`; read from ``boxes`` when
+    None); a larger one gives the same cells."""
+    b = _as_boxes(boxes)
     n = b.shape[0]
     empty = torch.zeros(0, dtype=torch.int64, device=b.device)
     if n == 0:
@@ -47,14 +79,8 @@ def box_cells(boxes: torch.Tensor, grid: BEVGrid) -> BoxCells:
     H, W = grid.shape
     cell = grid.cell
     origin = b.new_tensor([grid.x_min, grid.y_min])
-    half_diag = 0.5 * torch.hypot(b[:, 3], b[:, 4])
-    lo = torch.floor((b[:, :2] - half_diag[:, None] - origin) / cell).long()
-    hi = torch.floor((b[:, :2] + half_diag[:, None] - origin) / cell).long()
-    lo[:, 0].clamp_(0, W - 1)
-    lo[:, 1].clamp_(0, H - 1)
-    hi[:, 0].clamp_(-1, W - 1)
-    hi[:, 1].clamp_(-1, H - 1)
-    span = int((hi - lo + 1).clamp(min=1).max())
+    lo, hi = _cell_windows(b, grid)
+    span = window_span(b, grid) if span is None else int(span)
     steps = torch.arange(span, device=b.device)
     ix = lo[:, 0:1] + steps  # (N, S)
     iy = lo[:, 1:2] + steps

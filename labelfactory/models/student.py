@@ -68,7 +68,7 @@ class CenterPointStudent(nn.Module):
         C = cfg.num_classes
         targets = [
             build_center_targets(b, l, self.grid, C, velocity=v, with_velocity=cfg.with_velocity,
-                                 min_overlap=cfg.gaussian_overlap, min_radius=cfg.min_radius)
+                                 min_overlap=cfg.gaussian_overlap, min_radius=cfg.min_radius).to(out.heatmap_logits.device)
             for b, l, v in zip(batch.boxes, batch.labels, batch.velocity)
         ]
         hm_loss = heatmap_focal_loss(out.heatmap_logits, torch.stack([t.heatmap for t in targets]), self.class_weight)

@@ -3,7 +3,8 @@
 :func:`decode`: the top ``pre_max`` heatmap peaks (3x3 max-pool), their
 :data:`~labelfactory.models.box_coder.CENTER_CODE` decoded in float64 at the peak's integer cell,
 scores ``>= score_threshold``, class-aware rotated-BEV NMS at ``nms_iou``, at most
-``max_detections`` per frame. :func:`detect` runs the eval-mode forward pass first;
+``max_detections`` per frame. :func:`detect` runs the eval-mode forward pass first (on the
+student's device, the batch moved there once; boxes come back as host arrays);
 :func:`heatmap_proposals` gives the heatmap's top-k proposals (as HPD sees them).
 """
 
@@ -18,7 +19,7 @@ from labelfactory.models.box_coder import decode_center
 from labelfactory.models.detections import Detections
 from labelfactory.models.heatmap import gather_cells, topk_peaks
 from labelfactory.models.hpd import HeatmapProposals, extract_proposals
-from labelfactory.models.inference import eval_forward
+from labelfactory.models.inference import eval_forward, model_device
 from labelfactory.models.student import CenterPointStudent, StudentOutput
 
 
@@ -47,11 +48,11 @@ def decode(student: CenterPointStudent, out: StudentOutput, score_threshold: flo
 
 def detect(student: CenterPointStudent, batch: Batch, score_threshold: float | None = None) -> list[Detections]:
     """Detections of every frame (boxes, scores, labels, class probabilities, velocity or NaN)."""
-    return decode(student, eval_forward(student, batch), score_threshold)
+    return decode(student, eval_forward(student, batch.to(model_device(student))), score_threshold)
 
 
 def heatmap_proposals(student: CenterPointStudent, batch: Batch, k: int | None = None) -> list[HeatmapProposals]:
     """Top-``k`` (default ``hpd.k``) heatmap proposals of every frame (e.g. to inspect HPD)."""
     hpd = student.cfg.hpd
-    out = eval_forward(student, batch)
+    out = eval_forward(student, batch.to(model_device(student)))
     return [p.detach() for p in extract_proposals(torch.sigmoid(out.heatmap_logits), student.grid, k or hpd.k, hpd.peak_kernel)]

@@ -63,7 +63,7 @@ from labelfactory.models.encoders import BEVUNet, ImageEncoder, conv_block, lida
 from labelfactory.models.heatmap import PRIOR_BIAS, Peaks, build_center_targets, gather_cells, heatmap_focal_loss, topk_peaks
 from labelfactory.models.losses import LossResult, masked_l1, masked_smooth_l1, sigmoid_focal_loss
 from labelfactory.models.posenc import sinusoidal_2d
-from labelfactory.models.rasterize import box_cells, box_max_pool
+from labelfactory.models.rasterize import box_cells, box_max_pool, window_span
 from labelfactory.models.transfer import TransferCalibration, TransferProbes
 from labelfactory.models.view_transform import lift_heights, lift_to_bev
 
@@ -214,11 +214,15 @@ class BEVTeacher(nn.Module):
             return None
         frames = query_frames(batch)
         labels = torch.from_numpy(np.concatenate([q.labels for q in frames])).to(bev.device)
-        raw = torch.from_numpy(np.concatenate([q.boxes for q in frames])).to(bev.device)
+        host_raw = torch.from_numpy(np.concatenate([q.boxes for q in frames]))
+        raw = host_raw.to(bev.device)
+        # The widest cell window, read on the host (+1 covers a last-ulp difference on the device).
+        span = window_span(host_raw.to(bev.dtype), self.grid) + 1
         swapped = self.footprint_only[labels] & (raw[:, 4] > raw[:, 3])
         boxes = long_side_first(raw, swapped).to(bev.dtype)
-        batch_index = torch.repeat_interleave(torch.arange(len(local), device=bev.device), torch.tensor(counts, device=bev.device))
-        pooled, has_cells = box_max_pool(bev, box_cells(boxes, self.grid), batch_index)
+        batch_index = torch.repeat_interleave(torch.arange(len(local), device=bev.device), torch.tensor(counts, device=bev.device),
+                                              output_size=sum(counts))  # counts are host ints: no device sync
+        pooled, has_cells = box_max_pool(bev, box_cells(boxes, self.grid, span), batch_index)
         q = pooled + self.geometry_embed(box_geometry(boxes))
         bp = None
         if self.box_point_encoder is not None:
@@ -227,7 +231,7 @@ class BEVTeacher(nn.Module):
                                  "InputSpec.for_teacher(cfg)")
             cfg = self.cfg
             bp = gather_box_points(batch.points, batch.point_batch, boxes, batch_index, cfg.local_points,
-                                   cfg.local_window_scale, cfg.local_window_margin)
+                                   cfg.local_window_scale, cfg.local_window_margin, num_frames=len(local))
             point_feat = self.box_point_encoder(bp)
             q = q + point_feat
         centre_cell = torch.floor(self.grid.world_to_cell(boxes[:, :2])) + 0.5
@@ -267,7 +271,8 @@ class BEVTeacher(nn.Module):
         cfg = self.cfg
         C = cfg.num_classes
         targets = [
-            build_center_targets(b, l, self.grid, C, min_overlap=cfg.gaussian_overlap, min_radius=cfg.min_radius)
+            build_center_targets(b, l, self.grid, C, min_overlap=cfg.gaussian_overlap,
+                                 min_radius=cfg.min_radius).to(out.heatmap_logits.device)
             for b, l in zip(batch.boxes, batch.labels)
         ]
         hm_loss = heatmap_focal_loss(out.heatmap_logits, torch.stack([t.heatmap for t in targets]), self.class_weight)

@@ -1,6 +1,6 @@
 """What a frozen :class:`~labelfactory.models.teacher.BEVTeacher` says about a batch, as boxes.
 
-One eval-mode forward pass decoded on the host (float64 boxes in the lidar frame,
+One eval-mode forward pass on the teacher's device (the batch is moved there once) decoded on the host (float64 boxes in the lidar frame,
 :mod:`labelfactory.geometry.boxes`):
 
 * :func:`predict`: per frame the refined local boxes, the global detections and the heatmap
@@ -25,7 +25,7 @@ from labelfactory.models.box_coder import apply_correction, decode_center, long_
 from labelfactory.models.cover import return_extremes
 from labelfactory.models.detections import Detections, RefinedBoxes
 from labelfactory.models.hpd import HeatmapProposals, extract_proposals
-from labelfactory.models.inference import eval_forward
+from labelfactory.models.inference import eval_forward, model_device
 from labelfactory.models.teacher import BEVTeacher, GlobalOutput, LocalOutput, matched_targets, query_frames, targets_long_side_first
 from labelfactory.models.transfer import COVER_REACHES, OutOfFold, TransferCalibration, ensemble, scale_correction
 
@@ -47,6 +47,7 @@ def predict(
     global detections (score = sigmoid(class logit) x heatmap peak score, at the query's class,
     kept when >= ``score_threshold``) and the top-``num_proposals`` heatmap proposals for HPD."""
     cfg = teacher.cfg
+    batch = batch.to(model_device(teacher))
     out = eval_forward(teacher, batch)
     thr = cfg.score_threshold if score_threshold is None else score_threshold
     k = cfg.num_queries if num_proposals is None else num_proposals
@@ -73,6 +74,7 @@ def out_of_fold(teacher: BEVTeacher, batch: Batch) -> OutOfFold:
     empty = OutOfFold.concat([])
     if teacher.transfer_probes is None:
         return empty
+    batch = batch.to(model_device(teacher))
     out = eval_forward(teacher, batch).local
     if out is None:
         return empty

@@ -2,7 +2,9 @@
 
 ``train(model, batches, cfg, work_dir=...)`` runs ``cfg.steps`` AdamW steps of
 ``model.training_loss(batch, step)`` (a :class:`~labelfactory.models.losses.LossResult`; its parts are
-logged as floats). Reproducibility: the batch order is a function of
+logged as floats) on ``device``: the model is moved there once, every batch (built on the host) in
+one copy per step, optionally under ``precision`` autocast (:mod:`labelfactory.models.device`).
+Reproducibility: the batch order is a function of
 ``(cfg.seed, epoch)`` only, the learning rate a function of the step only, deterministic algorithms
 are switched on for the run, and checkpoints carry the optimizer and RNG states, so an interrupted run
 resumed from its last checkpoint continues exactly as an uninterrupted one (same thread count).
@@ -26,6 +28,7 @@ from labelfactory.progress import LineProgress
 from labelfactory.models.batch import Batch
 from labelfactory.models.checkpoint import Model, build_model, load_latest_checkpoint, save_checkpoint
 from labelfactory.models.config import TrainConfig
+from labelfactory.models.device import Precision, autocast
 from labelfactory.models.history import HistoryLog
 from labelfactory.models.schedule import FrameBatches, training_schedule
 
@@ -126,6 +129,8 @@ def train(
     progress: bool = False,
     on_step: Callable[[int, dict[str, float]], None] | None = None,
     stop_after: int | None = None,
+    device: torch.device | str = "cpu",
+    precision: Precision = "fp32",
 ) -> TrainResult:
     """Train ``model`` in place for ``cfg.steps`` steps (resuming from ``work_dir``'s last good checkpoint).
 
@@ -134,8 +139,11 @@ def train(
     ``progress``: show the losses (a rich bar on a terminal, a line every few seconds elsewhere).
     ``on_step(step, parts)`` is called after every step.
     ``stop_after``: stop after this many completed steps (a deliberate interruption, for tests and
-    time-boxed runs); the schedule still spans ``cfg.steps``. The model is left in eval mode.
+    time-boxed runs); the schedule still spans ``cfg.steps``. ``device`` / ``precision``: where the
+    steps run and their autocast (module doc). The model is left in eval mode, on ``device``.
     """
+    device = torch.device(device)
+    model.to(device)
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start, resumed = 0, None
@@ -159,7 +167,9 @@ def train(
         for step in range(start, end):
             for group in optimizer.param_groups:
                 group["lr"] = cfg.lr * lr_factor(step, cfg)
-            loss, named = model.training_loss(batch_for_step(batches, step, cfg.seed), step)
+            batch = batch_for_step(batches, step, cfg.seed).to(device)
+            with autocast(device, precision):
+                loss, named = model.training_loss(batch, step)
             parts = {k: float(v) for k, v in named.items()}
             if not torch.isfinite(loss):
                 raise StageError(f"{name} loss is {float(loss)} (parts {parts})", where=f"{name} training step {step}",
@@ -188,17 +198,18 @@ def train(
 
 def fit_items(
     model_cfg, items: Sequence, build: Callable, *, frames_per_batch: int, train_cfg: TrainConfig, epochs: float,
-    seed: int, work_dir: str | Path,
+    seed: int, work_dir: str | Path, device: torch.device | str = "cpu", precision: Precision = "fp32",
 ) -> tuple[Model, TrainConfig, HistoryLog]:
     """A fit stage's training: the model of ``model_cfg`` built with ``seed`` and trained in place on
     ``items`` (``build(item)`` makes an item's sample; ``frames_per_batch`` items per step,
     :class:`~labelfactory.models.schedule.FrameBatches` seeded by ``train_cfg.seed``) for ``epochs``
     passes, at most ``train_cfg.steps`` steps (:func:`~labelfactory.models.schedule.training_schedule`),
     resumable from ``work_dir``, where the losses are logged too, with progress on stderr (a bar on a
-    terminal, steady lines elsewhere). Returns the model, the schedule it ran and the loss log."""
+    terminal, steady lines elsewhere), on ``device`` at ``precision`` (:func:`train`). Returns the model
+    (on ``device``), the schedule it ran and the loss log."""
     batches = FrameBatches(items, build, frames_per_batch, train_cfg.seed)
     schedule = training_schedule(train_cfg, epochs, batches.batches_per_epoch)
     model = build_model(model_cfg, seed=seed)
     log = HistoryLog(work_dir)
-    train(model, batches, schedule, work_dir=work_dir, progress=True, on_step=log)
+    train(model, batches, schedule, work_dir=work_dir, progress=True, on_step=log, device=device, precision=precision)
     return model, schedule, log

@@ -29,7 +29,7 @@ def lift_heights(grid: BEVGrid, count: int) -> torch.Tensor:
 
 def sample_points(grid: BEVGrid, heights: torch.Tensor) -> torch.Tensor:
     """3D lidar-frame sample points of every cell column, (Z, H, W, 3) metres."""
-    centres = grid.cell_centers()  # (H, W, 2)
+    centres = grid.cell_centers().to(heights.device)  # (H, W, 2)
     Z = heights.shape[0]
     H, W = grid.shape
     xy = centres.expand(Z, H, W, 2)
@@ -111,7 +111,7 @@ def lift_to_bev(
     values = bilinear_gather(features.reshape(B * N, C, Hf, Wf), b * N + n, uv[b, n, p])
     target = b * P + p
     total = values.new_zeros(B * P, C).index_add_(0, target, values)
-    count = torch.bincount(target, minlength=B * P).to(features.dtype)
+    count = values.new_zeros(B * P).index_add_(0, target, values.new_ones(target.shape[0]))  # exact integer counts
     mean = total / count.clamp(min=1.0)[:, None]
     bev = mean.view(B, Z, H, W, C).permute(0, 4, 1, 2, 3).reshape(B, C * Z, H, W)
     coverage = (count > 0).to(features.dtype).view(B, Z, H, W).mean(dim=1, keepdim=True)

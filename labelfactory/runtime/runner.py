@@ -166,7 +166,7 @@ class Runner:
         keys = [f"{stage.name}-{p.shard}-{p.key.config_hash[:8]}-{time.time_ns()}" for p in todo]
         executor = self._executor()
         with self.progress.stage(stage.name, len(plans), done=result.reused) as bar:
-            for task, out in executor.run(execute_shard, tasks, keys, stage.resources):
+            for task, out in executor.run(execute_shard, tasks, keys, stage.resources_of(getattr(self.config, stage.name, None))):
                 if isinstance(out, BaseException):
                     failure = {"shard": task.shard, "frame_id": getattr(out, "frame_id", ""),
                                "error": getattr(out, "error", "") or type(out).__name__,
@@ -191,10 +191,11 @@ class Runner:
         from labelfactory.runtime.fit import FitTask, execute_fit, execute_fit_task
 
         executor = self._executor()
-        if stage.resources and executor.can_place(stage.resources):
+        resources = stage.resources_of(getattr(self.config, stage.name, None))
+        if resources and executor.can_place(resources):
             task = FitTask(str(self.store.root), config_to_dict(self.config), stage.name, asdict(plan.key))
             key = f"{stage.name}-fit-{plan.key.config_hash[:8]}-{time.time_ns()}"
-            for _, out in executor.run(execute_fit_task, [task], [key], stage.resources):
+            for _, out in executor.run(execute_fit_task, [task], [key], resources):
                 if isinstance(out, BaseException):
                     raise out
             return

@@ -107,7 +107,9 @@ class Stage:
     ``name``: unique; also the run sub-directory and the config section. ``version``: bump it
     when behaviour changes (invalidates cached shards). ``inputs``: upstream stage names.
     ``uses``: global config sections folded into this stage's cache key (e.g. ``classes``).
-    ``resources``: dask worker resources the stage's tasks need (e.g. ``{"GPU": 1}``).
+    ``resources``: dask worker resources the stage's tasks need (e.g. ``{"GPU": 1}``);
+    ``resources_for(cfg)``: those that depend on the stage's section (a torch stage asks for a GPU
+    unless its device is the CPU); a task asks for both (:meth:`resources_of`).
     ``shard_metadata(cfg)``: extra key/values stored in each shard's schema metadata (e.g.
     ``simulated: true`` for simulated detections). ``external_inputs(cfg)``: files or folders
     outside the run that the config points at (imported detections, model weights); their
@@ -126,6 +128,7 @@ class Stage:
     fit: Callable[[FitContext], None] | None = None
     uses: tuple[str, ...] = ("classes",)
     resources: dict[str, float] = field(default_factory=dict)
+    resources_for: Callable[[BaseModel], dict[str, float]] | None = None
     shard_metadata: Callable[[BaseModel], dict[str, str]] | None = None
     external_inputs: Callable[[BaseModel], list[str]] | None = None
     description: str = ""
@@ -140,6 +143,10 @@ class Stage:
             raise TypeError(f"{self.kind} stage {self.name} needs {' and '.join(missing)}")
         if self.kind == "source" and self.inputs:
             raise TypeError(f"source stage {self.name} reads no other stage")
+
+    def resources_of(self, cfg: BaseModel) -> dict[str, float]:
+        """The dask worker resources of this stage's tasks under its section ``cfg``."""
+        return {**self.resources, **(self.resources_for(cfg) if self.resources_for is not None else {})}
 
     @property
     def sharded(self) -> bool:

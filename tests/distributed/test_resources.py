@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import ast
 import dataclasses
-import importlib
 from functools import lru_cache
 from pathlib import Path
 
@@ -114,25 +113,29 @@ def uses_torch(module: str) -> bool:
 
 
 def _module_of(stage: str) -> str:
-    from labelfactory.stages import STAGE_MODULES
+    from labelfactory.stages import all_stages
 
-    return next(f"labelfactory.stages.{m}" for m in STAGE_MODULES
-                if importlib.import_module(f"labelfactory.stages.{m}").STAGE.name == stage)
+    declared = all_stages()[stage]
+    return (declared.run_frame or declared.run_scene or declared.fit).__module__
 
 
 #: torch stages that declare no resource (strict xfails: remove a name once its stage declares
-#: ``resources={"GPU": 1}``).
+#: ``resources_for`` or ``resources={"GPU": 1}``).
 UNDECLARED: set[str] = set()
+
+#: The section under which a stage runs torch, where its default does not (detect2d's simulated
+#: default has no model; its ``hf`` backend does).
+TORCH_SECTIONS = {"detect2d": {"backend": "hf", "hf": {"device": "cuda"}}}
+
+
+def _section(name: str, overrides: dict | None = None):
+    return STAGES[name].config_type.model_validate(overrides if overrides is not None else TORCH_SECTIONS.get(name, {}))
 
 
 def _declaration_cases():
     for name in STAGES:
         marks = []
-        if name == "detect2d":
-            marks.append(pytest.mark.xfail(strict=True, reason=(
-                "detect2d runs torch for backend='hf' but declares no resource; a static GPU tag would pin the "
-                "simulated/file backends to GPU workers too, so Stage.resources needs to depend on the stage config")))
-        elif name in UNDECLARED:
+        if name in UNDECLARED:
             marks.append(pytest.mark.xfail(strict=True, reason=f"stages/{name}.py uses torch but declares no resources"))
         yield pytest.param(name, marks=marks, id=name)
 
@@ -144,9 +147,21 @@ def test_scan_sees_torch_where_it_is():
 
 @pytest.mark.parametrize("name", list(_declaration_cases()))
 def test_stages_that_use_torch_declare_a_resource(name):
-    if not uses_torch(_module_of(name)):
+    if name not in TORCH_SECTIONS and not uses_torch(_module_of(name)):  # backends load by registry: no static import
         pytest.skip(f"{name} does not use torch")
-    assert STAGES[name].resources.get("GPU", 0) > 0, f"{name} uses torch: declare resources={{'GPU': 1}}"
+    assert STAGES[name].resources_of(_section(name)).get("GPU", 0) > 0, (
+        f"{name} uses torch: declare resources_for=lambda cfg: gpu_resources(cfg.device)")
+
+
+def test_resources_follow_the_device():
+    """Only work that runs torch off the CPU asks for a GPU worker."""
+    assert STAGES["detect2d"].resources_of(_section("detect2d", {})) == {}  # simulated: no model
+    assert STAGES["detect2d"].resources_of(_section("detect2d", {"backend": "hf"})) == {}  # hf's default device is the CPU
+    torch_stages = [n for n in STAGES if n != "detect2d" and uses_torch(_module_of(n))]
+    assert {"teacher", "student", "refine", "teacher_heatmaps", "predict"} <= set(torch_stages)
+    for name in torch_stages:
+        assert STAGES[name].resources_of(_section(name, {"device": "cpu"})) == {}, name
+        assert STAGES[name].resources_of(_section(name, {"device": "cuda:1"})) == {"GPU": 1}, name
 
 
 FIT_GPU_STAGE = next((n for n in STAGES if STAGES[n].kind == "fit"), None)

@@ -1,0 +1,96 @@
+"""Where a torch stage runs and at which precision.
+
+* ``device``: ``"auto"`` (CUDA when torch sees a GPU, else the CPU), ``"cpu"``, ``"cuda"`` or
+  ``"cuda:N"``. :func:`resolve_device` turns it into a :class:`torch.device`; asking for CUDA
+  where torch sees none is a :class:`~labelfactory.errors.ConfigError` naming the key.
+* ``precision``: ``"fp32"`` (the default: results as pinned by the tests), or ``"bf16"`` /
+  ``"fp16"`` autocast of the forward pass and loss (:func:`autocast`); the optimizer step and the
+  decoding stay float32/float64.
+
+:class:`TorchSection` is the base of the torch stages' config sections: it adds both keys. Each
+is left out of the section's dump while it has its default, so configs that do not set them
+keep their cache keys; ``device`` is placement (like ``run.workers``), ``precision`` a result
+choice, and both enter the cache key once set. :func:`gpu_resources` is the dask resource a
+section asks for: ``{"GPU": 1}`` unless its device is ``"cpu"``.
+"""
+
+from __future__ import annotations
+
+import re
+from contextlib import nullcontext
+from typing import Any, Literal
+
+import torch
+from pydantic import field_validator, model_serializer
+
+from labelfactory.config import Section
+from labelfactory.errors import ConfigError
+
+_DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+Precision = Literal["fp32", "bf16", "fp16"]
+_AUTOCAST_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
+_DEFAULTS = {"device": "auto", "precision": "fp32"}
+
+
+def check_device_name(name: str, where: str) -> str:
+    """``name`` when it is ``auto``, ``cpu``, ``cuda`` or ``cuda:N``; else a :class:`ConfigError`."""
+    if not isinstance(name, str) or not _DEVICE_RE.match(name):
+        raise ConfigError(f"bad device {name!r}", where=where, fix='use "auto", "cpu", "cuda" or "cuda:N"')
+    return name
+
+
+def resolve_device(name: str, where: str = "device") -> torch.device:
+    """The :class:`torch.device` of a device name; ``where`` names the config key in errors."""
+    check_device_name(name, where)
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device {name!r} asked for, but torch sees no CUDA GPU", where=where,
+                              fix=f'set {where} = "cpu" (or "auto"), or run on a machine with a GPU and a CUDA build of torch')
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ConfigError(f"device {name!r} asked for, but torch sees {torch.cuda.device_count()} GPU(s)", where=where,
+                              fix=f'set {where} = "cuda" (the first visible GPU) or check CUDA_VISIBLE_DEVICES')
+    return device
+
+
+def autocast(device: torch.device, precision: Precision):
+    """The autocast context of ``precision`` on ``device`` (no context for ``fp32``)."""
+    if precision == "fp32":
+        return nullcontext()
+    return torch.autocast(device_type=device.type, dtype=_AUTOCAST_DTYPES[precision])
+
+
+def gpu_resources(device: str) -> dict[str, float]:
+    """The dask worker resources a stage running on ``device`` asks for."""
+    return {} if device == "cpu" else {"GPU": 1}
+
+
+class TorchSection(Section):
+    """A torch stage's section: ``device`` (see module doc; ``"auto"``) and ``precision``
+    (``"fp32"``), both left out of the dump at their defaults."""
+
+    #: "auto" (CUDA when present), "cpu", "cuda" or "cuda:N".
+    device: str = "auto"
+    #: "fp32", or "bf16" / "fp16" autocast of the forward pass and loss.
+    precision: Precision = "fp32"
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, name: str) -> str:
+        if not _DEVICE_RE.match(name):
+            raise ValueError(f'bad device {name!r}: use "auto", "cpu", "cuda" or "cuda:N"')
+        return name
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler) -> dict[str, Any]:
+        data = handler(self)
+        for key, default in _DEFAULTS.items():
+            if data.get(key) == default:
+                data.pop(key)
+        return data
+
+    def torch_device(self, section: str) -> torch.device:
+        """This section's device resolved (errors name ``<section>.device``)."""
+        return resolve_device(self.device, f"{section}.device")
