@@ -10,6 +10,11 @@ Input: the frame's LiDAR points, its cameras and its ``detect2d`` rows; output: 
 * ``fnp``: dropped when no LiDAR point projects into its box or no candidate passes the range /
   IoU gates (as FnP does); ``default``: always lifted, with ``score x empty_score_scale`` when no
   support return ends up inside the box (``keep_empty=False`` drops those).
+
+Memory: the default preset's box search (and the joint refit of merged groups) runs over at most
+:data:`CHUNK_DETECTIONS` objects at a time, so the search's peak memory per frame does not grow
+with the number of detections. Each object's search is independent of the others in its batch,
+so the chunked result equals the one-batch result bit for bit (``tests/badinput``).
 """
 
 from __future__ import annotations
@@ -30,6 +35,18 @@ from labelfactory.lifting.merge import merge_groups
 from labelfactory.schemas import PROPOSALS
 
 REQUIRED_COLUMNS = ("det_id", "frame_id", "camera", "x1", "y1", "x2", "y2", "class_name", "score")
+#: objects searched in one batch by the default preset (bounds the search's peak memory).
+CHUNK_DETECTIONS = 256
+
+
+def in_chunks(fit, items: list, *args) -> list:
+    """``fit(items, *args)`` (one result per item) over consecutive slices of at most
+    :data:`CHUNK_DETECTIONS` items."""
+    out: list = []
+    size = CHUNK_DETECTIONS
+    for start in range(0, len(items), size):
+        out.extend(fit(items[start:start + size], *args))
+    return out
 
 
 class DetectionRows:
@@ -159,7 +176,7 @@ def _lift_default(points: np.ndarray, rows: DetectionRows, cfg: GBSConfig, groun
         evidences.extend(gather_camera(view, rows.rect[idx], priors, ground.height_above(view.xyz), sp))
         order.append(idx)
     rows_of = np.concatenate(order).astype(np.int64)  # result k belongs to detection rows_of[k]
-    results = gbs_default.fit_objects(evidences, ground, sp)  # the whole frame in one batch
+    results = in_chunks(gbs_default.fit_objects, evidences, ground, sp)
     groups, fitted = _merge_across_cameras(rows, rows_of, results, evidences, ground, cfg)
     out = []
     for g, res in zip(groups, fitted):
@@ -187,7 +204,11 @@ def _merge_across_cameras(rows: DetectionRows, rows_of: np.ndarray, results: lis
     boxes = np.stack([r.box for r in results])
     groups = merge_groups(boxes, rows.class_name[rows_of], rows.camera[rows_of], cfg.merge_bev_iou, cfg.merge_distance)
     multi = [g for g in groups if g.size > 1]
-    joint = gbs_default.fit_joint([[evidences[k] for k in g] for g in multi], [boxes[g] for g in multi], ground, cfg.search)
+
+    def fit_groups(chunk: list[np.ndarray], ground: GroundModel, params) -> list:
+        return gbs_default.fit_joint([[evidences[k] for k in g] for g in chunk], [boxes[g] for g in chunk], ground, params)
+
+    joint = in_chunks(fit_groups, multi, ground, cfg.search)
     joint_of = {int(g[0]): res for g, res in zip(multi, joint)}
     return groups, [results[g[0]] if g.size == 1 else joint_of[int(g[0])] for g in groups]
 

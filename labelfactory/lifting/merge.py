@@ -39,8 +39,7 @@ def merge_groups(
         return []
     classes = np.asarray(classes)
     cameras = np.asarray(cameras)
-    candidate = np.triu((classes[:, None] == classes[None, :]) & (cameras[:, None] != cameras[None, :]), k=1)
-    rows, cols = np.nonzero(candidate)
+    rows, cols = _candidate_pairs(boxes, classes, cameras, distance)
     centre = np.hypot(boxes[rows, 0] - boxes[cols, 0], boxes[rows, 1] - boxes[cols, 1])
     link = centre < distance
     overlap = ~link
@@ -66,3 +65,32 @@ def merge_groups(
     for i in range(n):
         groups.setdefault(root(i), []).append(i)
     return sorted((np.asarray(g, dtype=np.int64) for g in groups.values()), key=lambda g: int(g[0]))
+
+
+#: rows of the pair matrix built at once (bounds its memory to BLOCK x N).
+BLOCK = 256
+
+
+def _candidate_pairs(boxes: np.ndarray, classes: np.ndarray, cameras: np.ndarray,
+                     distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs ``i < j`` (row-major order) of one class, different cameras, whose BEV footprints
+    may touch or whose centres may be closer than ``distance``: centre distance within
+    ``max(distance, r_i + r_j)`` (``r``: half the BEV diagonal, with a small slack), so every
+    pair a link can join is kept. Built ``BLOCK`` rows at a time."""
+    n = boxes.shape[0]
+    _, cls = np.unique(classes.astype(str), return_inverse=True)
+    _, cam = np.unique(cameras.astype(str), return_inverse=True)
+    xy = boxes[:, :2]
+    radius = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
+    rows, cols = [], []
+    for start in range(0, n, BLOCK):
+        stop = min(start + BLOCK, n)
+        block = np.arange(start, stop)
+        ok = (cls[block, None] == cls[None, :]) & (cam[block, None] != cam[None, :])
+        ok &= np.arange(n)[None, :] > block[:, None]
+        gap = np.hypot(xy[block, None, 0] - xy[None, :, 0], xy[block, None, 1] - xy[None, :, 1])
+        ok &= gap <= np.maximum(distance, radius[block, None] + radius[None, :]) * (1.0 + 1e-9) + 1e-9
+        r, c = np.nonzero(ok)
+        rows.append(block[r])
+        cols.append(c)
+    return np.concatenate(rows), np.concatenate(cols)
