@@ -23,6 +23,7 @@ exactly. Artifact: ``model.pt`` + ``model.json`` (classes, config hashes, frame 
 
 from __future__ import annotations
 
+import logging
 import sys
 import zlib
 from dataclasses import dataclass
@@ -49,6 +50,8 @@ from labelfactory.models.train import fit_items
 from labelfactory.models.transfer import OutOfFold, TransferCalibration, calibrate
 from labelfactory.runtime.stage import FitContext, Stage
 from labelfactory.schemas.codecs import read_boxes
+
+_logger = logging.getLogger(__name__)
 
 
 class TeacherTrainConfig(TrainConfig):
@@ -192,7 +195,10 @@ def fit(ctx: FitContext) -> None:
                                        cfg.frames_per_batch)
     if calibration is not None:
         model.set_transfer(calibration)
-    save_artifact(ctx.out_dir, model, {
+    limits = teacher_limits(split.seen, calibration, schedule.steps, len(items))
+    for line in limits:
+        _logger.warning("teacher: %s", line)
+    save_artifact(ctx.out_dir, model, {**({"limits": limits} if limits else {}),
         "seen_classes": list(split.seen), "unseen_classes": list(split.unseen),
         "stage_config_hash": canonical_hash(cfg.model_dump(mode="json")),
         "train_frames": len(items), "global_targets": int(sum(len(it.classes) for it in items)),
@@ -201,6 +207,29 @@ def fit(ctx: FitContext) -> None:
         "steps": schedule.steps, "history": history_summary(log.read(), cfg.train.log_every),
         "transfer": None if calibration is None else calibration.to_json(),
     })
+
+
+#: Below these the teacher is reported as too little trained to help (the defaults train 800 steps).
+FEW_STEPS, FEW_FRAMES = 100, 8
+
+
+def teacher_limits(seen: tuple[str, ...], calibration: TransferCalibration | None, steps: int, frames: int) -> list[str]:
+    """One line per reason the teacher cannot improve the unseen pseudo labels (recorded in
+    ``model.json`` as ``limits`` and logged by ``run``): a single seen class (no class to hold out,
+    so no leave-one-class-out calibration), an all-zero transfer calibration (unseen boxes leave
+    ``refine`` as their GBS boxes, up to the global stream), too few steps or training frames."""
+    out = []
+    if len(seen) < 2:
+        out.append(f"one seen class ({', '.join(seen) or 'none'}): no leave-one-class-out calibration is possible, "
+                   "so unseen classes get no transferred correction")
+    elif calibration is not None and (calibration.center, calibration.size, calibration.yaw) == (0.0, 0.0, 0.0) \
+            and calibration.flip_threshold >= 1.0 and calibration.cover_cap == 0.0 and calibration.top_margin < 0:
+        out.append("the transfer calibration is all zero (no held-out seen class had enough matched boxes, or no "
+                   "correction helped without harm): refine's local boxes of unseen classes are their GBS boxes")
+    if steps < FEW_STEPS or frames < FEW_FRAMES:
+        out.append(f"trained {steps} steps on {frames} frames (fewer than {FEW_STEPS} steps or {FEW_FRAMES} frames): "
+                   "too little to learn corrections worth applying")
+    return out
 
 
 def transfer_calibration(model, items: list[TeacherItem], build, frames_per_batch: int) -> TransferCalibration | None:
@@ -218,7 +247,7 @@ def transfer_calibration(model, items: list[TeacherItem], build, frames_per_batc
 
 STAGE = Stage(
     name="teacher",
-    version="4",
+    version="5",
     kind="fit",
     config_type=TeacherStageConfig,
     inputs=("ingest", "gbs", "match"),

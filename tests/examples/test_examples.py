@@ -90,6 +90,11 @@ def test_example_runs_through_fuse(name, unseen, example_runs):
         assert pseudo == unseen
 
 
+def test_the_tiny_example_teacher_says_it_cannot_help(example_runs):
+    info = json.loads((RunStore(example_runs("kitti").run.dir).artifact_dir("teacher") / "model.json").read_text())
+    assert any("trained 4 steps on 1 frames" in line for line in info["limits"]), info.get("limits")
+
+
 def test_report_proposals_of_the_pool_leaves_the_seen_gt_copies_out_and_says_so(example_runs, tmp_path):
     from labelfactory.report.run import report_stage
 
