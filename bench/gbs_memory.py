@@ -6,8 +6,10 @@ until a frame holds ``--boxes`` detections (all on their own cameras), and ``lif
 default preset: evidence, batched search, cross-camera merge, proposals table) runs once in a
 **fresh** Python process per count; the parent reads that child's peak RSS from ``os.wait4``.
 Rows: boxes, seconds, peak RSS, and the RSS the lifting added over the child's baseline (frame
-and detections loaded). Verdict: the added peak of the largest count within ``--tolerance`` of
-the added peak at :data:`labelfactory.lifting.lift.CHUNK_DETECTIONS` boxes (one full chunk).
+and detections loaded). Beyond one full chunk (:data:`labelfactory.lifting.lift.CHUNK_DETECTIONS`
+boxes) the search's working memory stays put; what still grows is what is kept per detection
+(its evidence, result and output row). Verdict: that marginal growth from one chunk to the
+largest count at most ``--max-marginal`` MiB per 1,000 boxes (one batch per frame: about 170).
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/gbs_memory.py [--boxes 100 1000 4000] [--preset default]
 """
@@ -83,7 +85,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--boxes", type=int, nargs="+", default=[100, 4000])
     parser.add_argument("--preset", default="default", choices=["default", "fnp"])
-    parser.add_argument("--tolerance", type=float, default=0.25)
+    parser.add_argument("--max-marginal", type=float, default=20.0, help="MiB per 1,000 boxes beyond one chunk")
     parser.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
@@ -99,11 +101,13 @@ def main() -> int:
         r["added_mib"] = added
         print(f"{r['boxes']:>7} {r['proposals']:>9} {r['seconds']:>8.2f} {r['peak_kib'] / 1024.0:>9.0f} {added:>10.0f} "
               f"{1000.0 * added / r['boxes']:>13.1f}")
-    chunk = next(r for r in rows if r["boxes"] == CHUNK_DETECTIONS)["added_mib"]
+    chunk = next(r for r in rows if r["boxes"] == CHUNK_DETECTIONS)
     largest = rows[-1]
-    ok = largest["added_mib"] <= (1.0 + args.tolerance) * max(chunk, 1.0) + 32.0
-    print(f"verdict: {'OK' if ok else 'FAIL'}: {largest['boxes']} boxes add {largest['added_mib']:.0f} MiB, one chunk "
-          f"{chunk:.0f} MiB (tolerance {args.tolerance:.0%} + 32 MiB)")
+    extra = max(largest["boxes"] - chunk["boxes"], 1)
+    marginal = 1000.0 * (largest["added_mib"] - chunk["added_mib"]) / extra
+    ok = marginal <= args.max_marginal
+    print(f"verdict: {'OK' if ok else 'FAIL'}: from {chunk['boxes']} to {largest['boxes']} boxes the peak grows "
+          f"{marginal:.1f} MiB per 1,000 boxes (at most {args.max_marginal:g})")
     return 0 if ok else 1
 
 
