@@ -126,18 +126,9 @@ class NuScenesInfoAdapter:
         except KeyError as exc:
             raise DataError(f"info entry misses field {exc}", where=where,
                             fix="re-create the info file with mmdetection3d >= 1.1") from None
-        return Frame(
-            frame_id=frame_id,
-            scene_id=self._scene_id(entry),
-            timestamp=int(round(float(entry["timestamp"]) * 1e6)),
-            lidar_path=str(lidar_path),
-            lidar_format="nuscenes_bin",
-            cameras=cameras,
-            gt=gt,
-            lidar2ego=lidar2ego,
-            ego2global=ego2global,
-            dataset=self.name,
-        )
+        timestamp = int(round(float(entry["timestamp"]) * 1e6))  # seconds -> microseconds
+        return Frame(frame_id, self._scene_id(entry), timestamp, str(lidar_path), "nuscenes_bin", cameras, gt,
+                     lidar2ego=lidar2ego, ego2global=ego2global, dataset=self.name)
 
     def annotations_2d(self, frame_id: str) -> list[dict]:
         """The entry's ``cam_instances`` (projected GT boxes) of the selected cameras with a detection class."""
