@@ -282,6 +282,19 @@ def report_proposals(
     console.print(f"report: {paths['markdown']}")
 
 
+@report_app.command("heldout")
+@handle_errors
+def report_heldout(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/heldout)")] = None,
+):
+    """On held-out scenes, unseen classes: AP / recall of the GBS proposals, the fused pool and the student."""
+    from labelfactory.report.heldout import heldout_table
+
+    typer.echo(heldout_table(_load(config, set_), out))
+
+
 @report_app.command("pool")
 @handle_errors
 def report_pool(

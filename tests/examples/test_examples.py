@@ -116,3 +116,22 @@ def test_eval_of_the_pool_names_the_unscored_gt_copies(example_runs, tmp_path):
     text = paths["markdown"].read_text()
     assert "Not scored: 18 rows of source gt (copies of the seen-class GT)" in text
     assert "AP_unseen scores its pseudo labels" in text
+
+
+def test_the_heldout_table_measures_on_the_held_out_scenes_only(example_runs, tmp_path):
+    from labelfactory.report.heldout import heldout_table
+
+    text = heldout_table(example_runs("kitti"), tmp_path)
+    head, _, *rows = text.splitlines()
+    assert "1 held-out frames (000134)" in head and "unseen classes (bicycle)" in head
+    assert [r.split("|")[1].strip() for r in rows[:2]] == ["GBS proposals", "fused pool"]
+    assert "- student: stage predict has not run" in text
+    assert (tmp_path / "heldout.md").read_text() == text
+
+
+def test_the_heldout_table_refuses_a_run_without_held_out_scenes(example_runs):
+    from labelfactory.errors import StageError
+    from labelfactory.report.heldout import heldout_table
+
+    with pytest.raises(StageError, match="no held-out frames"):
+        heldout_table(example_runs("nuscenes"))
