@@ -74,7 +74,10 @@ def main() -> None:
     parser.add_argument("--preds", type=int, default=200)
     parser.add_argument("--gt", type=int, default=40)
     parser.add_argument("--loop-frames", type=int, default=60)
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes: the script runs end to end (CI), no timing worth reading")
     args = parser.parse_args()
+    if args.smoke:
+        args.frames, args.preds, args.gt, args.loop_frames = 20, 20, 5, 4
     cfg = DetectionConfig.cvpr_2019()
 
     t0 = time.perf_counter()

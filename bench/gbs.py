@@ -43,6 +43,8 @@ from labelfactory.schemas import DETECTIONS_2D  # noqa: E402
 
 #: The real frames shared next to the checkout (``<repo>/../shared/data/real``); ``--data`` overrides it.
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+#: The fixture copy in the checkout (``--smoke``).
+SMOKE_DATA = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "real"
 
 
 def fnp_frame(points: np.ndarray, cameras, dets: pa.Table, cfg: GBSConfig, loop: bool) -> int:
@@ -77,7 +79,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder holding nuscenes_demo/")
     parser.add_argument("--repeat", type=int, default=7)
+    parser.add_argument("--smoke", action="store_true", help="the small fixture copy, one round: the script runs end to end (CI), no timing worth reading")
     args = parser.parse_args()
+    if args.smoke:
+        args.data, args.repeat = SMOKE_DATA, 1
     if not (args.data / "nuscenes_demo").is_dir():
         parser.error(f"{args.data} holds no nuscenes_demo/: pass --data DIR, the folder holding nuscenes_demo/ "
                      "(tests/fixtures/real is a smaller copy: no SAM3, two KITTI frames)")

@@ -101,7 +101,11 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=200)
     ap.add_argument("--height", type=int, default=112)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes: the script runs end to end (CI), no timing worth reading")
     args = ap.parse_args()
+    if args.smoke:
+        args.frames, args.until, args.train_steps, args.shard_size = [2, 4], args.until or "gbs", 1, 2
+        args.frames_per_scene, args.width, args.height = 2, 96, 54
     args.until = args.until or default_until()
 
     from labelfactory.data.synthetic import generate

@@ -65,10 +65,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=2)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes: the script runs end to end (CI), no timing worth reading")
     args = parser.parse_args()
+    if args.smoke:
+        args.batch, args.repeat = 1, 1
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
-        root = generate(Path(tmp) / "data", frames=max(args.batch, 2), scenes=1, seed=0, width=400, height=225)
+        size = (160, 90) if args.smoke else (400, 225)
+        root = generate(Path(tmp) / "data", frames=max(args.batch, 2), scenes=1, seed=0, width=size[0], height=size[1])
         adapter = make_adapter(DatasetConfig(kind="nuscenes", root=str(root), version="v1.0-synthetic"))
         frames = [adapter.load(f) for f in adapter.list_frames()]
         rows = [
@@ -79,6 +83,8 @@ def main() -> None:
             ("student", "budget (stage default)", StudentConfig(), student_batch),
             ("student", "large", StudentConfig.large(), student_batch),
         ]
+        if args.smoke:
+            rows = [r for r in rows if r[1] == "tiny"]
         print(f"| model | size | BEV | params (M) | train step, {args.batch} frames (s) | inference, 1 frame (s) |")
         print("|---|---|---|---:|---:|---:|")
         for kind, size, cfg, make in rows:

@@ -92,9 +92,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 3000])
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes: the script runs end to end (CI), no timing worth reading")
     args = parser.parse_args()
+    if args.smoke:
+        args.sizes, args.repeat = [50], 1
 
-    cases = [("spread", n, 100.0) for n in args.sizes] + [("crowded", 1000, 12.0)]
+    cases = [("spread", n, 100.0) for n in args.sizes] + ([] if args.smoke else [("crowded", 1000, 12.0)])
     header = (f"{'op':<10} {'scene':<8} {'N':>5} {'ours ms':>9} {'ours box/s':>11} {'shapely ms':>11} "
               f"{'shapely box/s':>14} {'ratio':>7}  agree")
     print(f"BEV IoU matrix (N x N) and class-agnostic BEV NMS, IoU > {THRESHOLD}; best of {args.repeat}")

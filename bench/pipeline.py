@@ -170,8 +170,9 @@ def gbs_loop_rows(run_dir: Path, args) -> list[Row]:
 
     if all_frames(True) != all_frames(False):
         return [na("gbs FnP vectorised vs loop", "loop and vectorised disagree")]
-    t_loop = gbs.best_time(lambda: all_frames(True), 1)
-    t_fast = gbs.best_time(lambda: all_frames(False), args.repeat)
+    best = gbs.interleaved_best({"loop": lambda: all_frames(True), "fast": lambda: all_frames(False)},
+                                max(args.repeat, 1), slow={"loop"})
+    t_loop, t_fast = best["loop"], best["fast"]
     return [Row("gbs FnP search, vectorised", f"{len(frames)} frames, {n} detections", f"{n / t_fast:,.0f} detections/s",
                 f"per-candidate loop {n / t_loop:,.0f} detections/s", f"{t_loop / t_fast:.1f}x")]
 
@@ -210,7 +211,7 @@ def training_rows(data: Path, args) -> list[Row]:
     for kind, make in wanted:
         if kind in missing:
             continue
-        cfg = models.TEACHER_BUDGET if kind == "teacher" else models.STUDENT_BUDGET
+        cfg = stages[kind].config_type().model  # the stage's model size
         r = models.bench(cfg, getattr(models, make), frames, args.batch, args.repeat)
         rows.append(Row(f"{kind} training (stage model)", f"AdamW steps of {args.batch} frames, batch building included",
                         f"{args.batch / r['step']:.2f} samples/s", f"inference {1 / r['infer']:.2f} frames/s"))
@@ -262,7 +263,11 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=2, help="frames per training step")
     ap.add_argument("--eval-frames", type=int, default=1000)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes: the script runs end to end (CI), no timing worth reading; a failed row fails the script")
     args = ap.parse_args()
+    if args.smoke:
+        args.frames, args.scenes, args.width, args.height, args.shard_size = 4, 1, 160, 90, 2
+        args.workers, args.train_steps, args.gbs_frames, args.batch, args.eval_frames, args.repeat = [1], 1, 1, 1, 20, 1
 
     stages = list(registered())
     rows: list[Row] = []
@@ -294,6 +299,9 @@ def main() -> None:
         rows += guarded("nuScenes eval", eval_rows, args)
         rows += e2e_rows(timings, args.frames)
     print_table(rows, args, stages)
+    failed = [r.component for r in rows if r.rate.startswith("n/a (failed")]
+    if args.smoke and failed:
+        raise SystemExit(f"failed rows: {', '.join(failed)}")
 
 
 if __name__ == "__main__":

@@ -65,7 +65,10 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=800)
     ap.add_argument("--height", type=int, default=450)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes: the script runs end to end (CI), no timing worth reading")
     args = ap.parse_args()
+    if args.smoke:
+        args.frames, args.scenes, args.width, args.height = 2, 1, 160, 90
     with tempfile.TemporaryDirectory() as tmp:
         r = run(args.frames, args.scenes, args.width, args.height, args.seed, Path(tmp))
     n = args.frames
