@@ -262,6 +262,15 @@ def show_config(config: ConfigOpt = None, set_: SetOpt = None):
     typer.echo(config_reference(_load(config, set_)))
 
 
+def _box_stages() -> str:
+    from labelfactory.report.run import box_stages
+
+    return ", ".join(box_stages())
+
+
+#: the stages with 3D boxes (what report, eval and viz take as --stage), for the help texts.
+_BOX_STAGES = _box_stages()
+
 report_app = typer.Typer(no_args_is_help=True, help="Quality reports (Markdown + JSON + PNG) of a run's labels.")
 app.add_typer(report_app, name="report")
 
@@ -271,7 +280,7 @@ app.add_typer(report_app, name="report")
 def report_proposals(
     config: ConfigOpt = None,
     set_: SetOpt = None,
-    stage: Annotated[str, typer.Option("--stage", help="proposal/label stage to score: gbs, discovery, refine, fuse")] = "gbs",
+    stage: Annotated[str, typer.Option("--stage", help=f"stage to score: {_BOX_STAGES}")] = "gbs",
     out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/STAGE)")] = None,
 ):
     """Precision, recall, AP (centre distance and 3D IoU), errors and AR of proposals vs full GT."""
@@ -334,7 +343,7 @@ def experiment_ablation(
 def eval_cmd(
     config: ConfigOpt = None,
     set_: SetOpt = None,
-    stage: Annotated[str, typer.Option("--stage", help="stage whose boxes are scored (predict, fuse, gbs, ...)")] = "fuse",
+    stage: Annotated[str, typer.Option("--stage", help=f"stage whose boxes are scored: {_BOX_STAGES}")] = "fuse",
     out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/eval_STAGE)")] = None,
 ):
     """nuScenes mAP / NDS (devkit-exact), AP on seen and unseen classes, per-class table."""
@@ -372,7 +381,7 @@ def export_cmd(
 def viz(
     config: ConfigOpt = None,
     set_: SetOpt = None,
-    stage: Annotated[Optional[str], typer.Option("--stage", help="labels to draw (gbs, fuse, ...); none: GT only")] = "gbs",
+    stage: Annotated[Optional[str], typer.Option("--stage", help=f"labels to draw ({_BOX_STAGES}); none: GT only")] = "gbs",
     frame: Annotated[Optional[list[str]], typer.Option("--frame", help="frame id (repeatable)")] = None,
     frames: Annotated[int, typer.Option("--frames", help="render the first N frames into one folder")] = 4,
     out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/viz)")] = None,

@@ -28,3 +28,11 @@ def test_an_unknown_until_stage_exits_2(tmp_path):
     result = invoke("run", "--until", "fusee", "--set", f'run.dir="{tmp_path / "run"}"')
     assert result.exit_code == 2, result.output
     assert "unknown stage 'fusee'" in result.output and "fuse" in result.output
+
+
+@pytest.mark.parametrize("command", [["viz"], ["report", "proposals"], ["eval"]])
+def test_the_help_lists_the_stages_that_the_command_takes(command):
+    result = invoke(*command, "--help")
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    assert ", ".join(box_stages()) in text, text
