@@ -65,3 +65,12 @@ def test_a_sweep_with_only_far_points_is_an_error(tmp_path):
     with pytest.raises(DataError, match="all 6 points lie farther than") as err:
         read_points(path, "nuscenes_bin")
     assert str(path) in str(err.value)
+
+
+def test_the_whole_pipeline_raises_no_numeric_warning(small_dataset, tmp_path):
+    """Every registered stage (fit stages at two steps) on the clean dataset with RuntimeWarnings
+    (overflow, invalid value, divide by zero, mean of empty slice) turned into errors."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        got = run_serial(tmp_path / "run", small_dataset, shard_size=2)
+    assert got["ingest"].num_rows == 4 and set(got) == set(map_stages_of(None))
