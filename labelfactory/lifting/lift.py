@@ -11,10 +11,10 @@ Input: the frame's LiDAR points, its cameras and its ``detect2d`` rows; output: 
   IoU gates (as FnP does); ``default``: always lifted, with ``score x empty_score_scale`` when no
   support return ends up inside the box (``keep_empty=False`` drops those).
 
-Memory: the default preset's box search (and the joint refit of merged groups) runs over at most
-:data:`CHUNK_DETECTIONS` objects at a time, so the search's peak memory per frame does not grow
-with the number of detections. Each object's search is independent of the others in its batch,
-so the chunked result equals the one-batch result bit for bit (``tests/badinput``).
+Memory: the box search of both presets (and the default's joint refit of merged groups) runs
+over at most :data:`CHUNK_DETECTIONS` objects at a time, so the search's peak memory per frame
+does not grow with the number of detections. Each object's search is independent of the others
+in its batch, so the chunked result equals the one-batch result bit for bit (``tests/badinput``).
 """
 
 from __future__ import annotations
@@ -153,7 +153,8 @@ def _lift_fnp(points: np.ndarray, rows: DetectionRows, cfg: GBSConfig) -> list[d
     for cam, idx in rows.by_camera():
         view = camera_view(points, cam, columns=columns)
         priors = np.array([cfg.prior(c) for c in rows.class_name[idx]], dtype=np.float64)
-        results = gbs_fnp.lift_camera(view, rows.rect[idx], priors, cfg.fnp)
+        results = in_chunks(lambda ks, v, p: gbs_fnp.lift_camera(v, rows.rect[idx[ks]], priors[ks], p),
+                            np.arange(idx.size), view, cfg.fnp)
         norm = cfg.fnp.density_weight + cfg.fnp.iou_weight
         for i, res in zip(idx, results):
             if res is None:

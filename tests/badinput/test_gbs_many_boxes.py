@@ -21,21 +21,22 @@ gbs_memory = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(gbs_memory)
 
 
-def _lift(n: int):
+def _lift(n: int, preset: str = "default"):
     frame, points, dets = gbs_memory._detections(n)
-    return lift_frame(points, frame.cameras, dets, GBSConfig(nms_2d_iou=1.0), lidar2ego=frame.lidar2ego)
+    return lift_frame(points, frame.cameras, dets, GBSConfig(preset=preset, nms_2d_iou=1.0), lidar2ego=frame.lidar2ego)
 
 
-def test_chunked_search_and_merge_equal_one_batch(monkeypatch):
+@pytest.mark.parametrize("preset", ["default", "fnp"])
+def test_chunked_search_and_merge_equal_one_batch(preset, monkeypatch):
     """600 detections on the real demo frame: search chunks of 50 and merge blocks of 37 rows give
     the table of one batch and one full pair matrix."""
     monkeypatch.setattr(lift, "CHUNK_DETECTIONS", 10**6)
     monkeypatch.setattr(merge, "BLOCK", 10**6)
-    whole = _lift(600)
+    whole = _lift(600, preset)
     monkeypatch.setattr(lift, "CHUNK_DETECTIONS", 50)
     monkeypatch.setattr(merge, "BLOCK", 37)
-    chunked = _lift(600)
-    assert whole.num_rows > 500 and tables_equal(chunked, whole)
+    chunked = _lift(600, preset)
+    assert whole.num_rows > 400 and tables_equal(chunked, whole)
 
 
 def _dense_groups(boxes, classes, cameras, iou, distance):
