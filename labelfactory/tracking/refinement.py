@@ -5,7 +5,9 @@
   observation weighted by ``score * (1 + LiDAR points in the box)``.
 * **Motion**: the centres are RTS-smoothed with the constant-velocity filter over every frame of
   the lifetime (gap frames get interpolated states). A track is *moving* when its mean speed
-  (net smoothed displacement / duration) exceeds ``speed_threshold`` (m/s).
+  (net smoothed displacement / duration) exceeds ``speed_threshold`` (m/s) and the displacement
+  exceeds the object's length: the centre of a parked object's boxes drifts as different parts of
+  it come into view, but never by more than its own length.
 * **Moving track**: centre = smoothed centre; heading = direction of the smoothed velocity in
   frames faster than ``speed_threshold``, else that of the nearest such frame, front/back from
   the motion (:func:`motion_heading`: a reversing vehicle keeps its front); velocity = the
@@ -15,6 +17,10 @@
   observed headings; velocity 0.
 * The bottom of the box (``z - h / 2``) follows the observations (weighted median for static
   tracks, interpolated for moving ones), so a changed height keeps the box on the ground.
+* **Height from the returns**: the LiDAR returns above the box's footprint, gathered over every
+  observed frame, bound the object's height from below (size priors are often too low, e.g. cones):
+  the height becomes the ``top_percentile`` of the returns' heights above the bottom when that is
+  higher (:func:`height_from_returns`; returns up to ``headroom`` m above the box count).
 """
 
 from __future__ import annotations
@@ -33,6 +39,10 @@ class RefinementConfig(Section):
     """``speed_threshold`` (m/s): above it a track or frame counts as moving."""
 
     speed_threshold: float = Field(default=1.0, ge=0.0)
+    refit_height: bool = True
+    headroom: float = Field(default=1.0, ge=0.0)
+    min_returns: int = Field(default=10, ge=1)
+    top_percentile: float = Field(default=98.0, gt=0.0, le=100.0)
 
 
 @dataclass(frozen=True)
@@ -100,6 +110,14 @@ def _least_turning(axis: np.ndarray) -> np.ndarray:
     return options[np.arange(n), choice]
 
 
+def height_from_returns(heights: np.ndarray, height: float, cfg: RefinementConfig) -> float:
+    """The track's height given the heights (m above the box bottom) of the returns over its
+    footprint: raised to their ``top_percentile`` when enough returns reach higher, else kept."""
+    if not cfg.refit_height or len(heights) < cfg.min_returns:
+        return height
+    return max(height, float(np.percentile(heights, cfg.top_percentile)))
+
+
 def fit_track(times: np.ndarray, frames: np.ndarray, boxes: np.ndarray, weights: np.ndarray, model: MotionModel,
               cfg: RefinementConfig) -> TrackFit:
     """Refine one track observed at ``frames`` (n,) increasing frame indices into ``times`` (F,) s,
@@ -113,7 +131,7 @@ def fit_track(times: np.ndarray, frames: np.ndarray, boxes: np.ndarray, weights:
     duration = float(times[span[-1]] - times[span[0]])
     travel = float(np.hypot(*(states[-1, :2] - states[0, :2])))
     heading = motion_heading(states[:, 2:], cfg.speed_threshold)
-    moving = duration > 0 and travel / duration > cfg.speed_threshold and heading is not None
+    moving = duration > 0 and travel / duration > cfg.speed_threshold and travel > size[0] and heading is not None
     out = np.zeros((len(span), 7))
     out[:, 3:6] = size
     if moving:

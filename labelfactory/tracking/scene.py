@@ -17,10 +17,10 @@ import numpy as np
 
 from labelfactory.boxes import Boxes, object_array
 from labelfactory.geometry.iou import bev_iou
-from labelfactory.geometry.boxes import normalize_yaw
+from labelfactory.geometry.boxes import normalize_yaw, points_to_box_local
 from labelfactory.tracking.association import AssociationConfig, associate
 from labelfactory.tracking.recall import RecallConfig, is_flicker, lidar_support, track_score
-from labelfactory.tracking.refinement import RefinementConfig, TrackFit, fit_track
+from labelfactory.tracking.refinement import RefinementConfig, TrackFit, fit_track, height_from_returns
 from labelfactory.tracking.world import to_global, to_lidar, velocity_to_lidar
 
 #: Tolerances below which a refined field counts as unchanged (m, rad, m/s-free, score).
@@ -109,6 +109,7 @@ def track_scene(frames: SceneFrames, pseudo: Boxes, others: Boxes, scene_id: str
             continue
         fit = fit_track(frames.times, frame_of[rows], boxes_g[rows], weights[rows], model, refine)
         stats.moving += int(fit.moving)
+        _refit_height(fit, rows, frame_of, frames, points, recall.ground_clearance, refine)
         _apply(fit, rows, frame_of, frames, boxes, velocity, changed)
         if recall.fill_gaps:
             added += _gap_boxes(fit, rows, frame_of, frames, pseudo, others, points, tid, cls,
@@ -141,6 +142,29 @@ def _track_class(classes: np.ndarray, weights: np.ndarray) -> str:
     for c, w in zip(classes, weights):
         totals[str(c)] = totals.get(str(c), 0.0) + float(w)
     return max(totals, key=lambda c: totals[c])
+
+
+def _refit_height(fit: TrackFit, rows: np.ndarray, frame_of: np.ndarray, frames: SceneFrames, points,
+                  clearance: float, cfg: RefinementConfig) -> None:
+    """Raise the fit's height to what the returns over its footprint show (in place, bottom kept)."""
+    if not cfg.refit_height:
+        return
+    h = float(fit.boxes[0, 5])
+    heights = []
+    for r in rows:
+        k = int(frame_of[r])
+        box = to_lidar(fit.boxes[k - int(fit.frames[0]) : k - int(fit.frames[0]) + 1], frames.poses[k])[0]
+        pts = points(k)
+        near = np.hypot(pts[:, 0] - box[0], pts[:, 1] - box[1]) <= np.hypot(box[3], box[4]) / 2.0
+        local = points_to_box_local(pts[near], box[None])[0]
+        up = local[:, 2] + h / 2.0  # height above the bottom
+        inside = (np.abs(local[:, 0]) <= box[3] / 2) & (np.abs(local[:, 1]) <= box[4] / 2) & \
+                 (up >= clearance) & (up <= h + cfg.headroom)
+        heights.append(up[inside])
+    new = height_from_returns(np.concatenate(heights) if heights else np.zeros(0), h, cfg)
+    if new > h:
+        fit.boxes[:, 2] += (new - h) / 2.0
+        fit.boxes[:, 5] = new
 
 
 def _apply(fit: TrackFit, rows: np.ndarray, frame_of: np.ndarray, frames: SceneFrames, boxes: np.ndarray,

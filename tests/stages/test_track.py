@@ -67,7 +67,7 @@ def _labels_part(t: pa.Table) -> pa.Table:
 
 
 def test_scene_rows_refined_and_seen_gt_passed_through(tmp_path):
-    frames = _frames(tmp_path, 6)
+    frames = _frames(tmp_path, 8)  # 10.5 m of travel: more than the truck's length, so it moves
     fuse = _fuse_rows(frames)
     out = track.track_run_scene(_context(frames, fuse))
     assert out.schema.equals(TRACKED_LABELS)

@@ -107,3 +107,20 @@ def test_static_track_is_one_world_box_with_the_majority_heading():
     np.testing.assert_allclose(out.velocity, 0.0, atol=1e-9)
     yaws = np.array([0.1, 0.2, 0.15 + np.pi, 0.12])
     assert abs(static_heading(yaws, np.ones(4)) - 0.14) < 0.05
+
+
+def test_height_rises_to_the_returns_over_the_footprint_and_the_bottom_stays():
+    from labelfactory.boxes import Boxes
+
+    n = 8
+    cone = [dict(cls="traffic_cone", size=(0.4, 0.4, 1.2), track=[(15.0, 3.0, 0.0)] * n)]
+    frames, boxes, _ = scene(ego_poses(n, speed=3.0), cone)
+    low = boxes.boxes.copy()
+    bottom = low[:, 2] - low[:, 5] / 2
+    low[:, 5], low[:, 2] = 0.8, bottom + 0.4  # a prior 0.4 m too low
+    out, _ = _run(frames, Boxes(low, **boxes.fields))
+    assert (out.boxes[:, 5] > 1.0).all() and all("size" in c for c in out.changed)  # returns reach 0.9 * 1.2 m
+    np.testing.assert_allclose(out.boxes[:, 2] - out.boxes[:, 5] / 2, bottom, atol=1e-6)
+    flat, _ = track_scene(frames, Boxes(low, **boxes.fields), no_gt(), "s", AssociationConfig(),
+                          RefinementConfig(refit_height=False), RecallConfig())
+    np.testing.assert_allclose(flat.boxes[:, 5], 0.8)
