@@ -1,7 +1,7 @@
 """Configuration of the nuScenes detection metric (nuscenes-devkit 1.2.0).
 
 Mirrors ``nuscenes/eval/detection/configs/detection_cvpr_2019.json`` (the constants are in
-:mod:`labelfactory.eval.constants`); see the reference ``algorithms.md`` section 4 for the
+:mod:`labelfactory.eval.constants`); see ``docs/nuscenes-eval.md`` for the
 semantics.
 """
 

@@ -10,7 +10,7 @@ Public API (``gt`` / ``pred`` are :class:`~labelfactory.eval.boxes.EvalBoxes`)::
 
 ``accumulate`` takes any distance (``dist_fcn="iou_3d"`` with ``dist_th = 1 - IoU``);
 :func:`accumulate_thresholds` does several thresholds in one matching pass. Every formula
-follows ``algorithms.md`` section 4 and ``nuscenes/eval/detection/{algo,data_classes}.py``
+follows ``docs/nuscenes-eval.md`` and ``nuscenes/eval/detection/{algo,data_classes}.py``
 operation by operation, so results agree with the devkit to the last bit or two (the
 remaining differences come from numpy's ``arctan2``/quaternion kernels when comparing against
 a devkit run on a different numpy build).

@@ -7,7 +7,7 @@ The BEV intersection of two rotated rectangles is computed exactly by Sutherland
 clipping, vectorised over pairs: box ``a`` is expressed in the frame of box ``b``, where ``b`` is
 the axis-aligned rectangle ``|x| <= l_b/2, |y| <= w_b/2``, and ``a``'s footprint is clipped by
 those four half-planes in turn. Unlike OpenPCDet's ``iou3d_cpu`` (see
-``/work/shared/reference/algorithms.md`` §5.4) there is no 1 cm inside-test margin, so identical
+``docs/heads.md``, "IoU") there is no 1 cm inside-test margin, so identical
 boxes give IoU 1, touching boxes 0 and contained boxes the exact area/volume ratio. 3D IoU uses
 the BEV overlap *area* times the height overlap (OpenPCDet semantics). Pairs whose circumscribed
 BEV circles do not meet or that a separating axis splits, and boxes of zero area/volume, are

@@ -1,6 +1,6 @@
 """Class-agnostic object discovery in 2D-box frustums (OP3Det-style; our reconstruction).
 
-OP3Det's code is not public (``algorithms.md`` §3.1); this follows its published idea - lift
+OP3Det's code is not public (``docs/gbs.md``, "Discovery"); this follows its published idea - lift
 2D evidence with LiDAR at several 3D proximity scales, fit boxes without class priors, rank by
 objectness, merge across scales - with no learned part:
 

@@ -1,6 +1,6 @@
 """Our Greedy Box Seeker: ground-aware, visibility-checked, coarse-to-fine box search.
 
-It fixes the weaknesses of FnP's GBS listed in ``algorithms.md`` §1.8 / §2:
+It fixes the weaknesses of FnP's GBS listed in ``docs/gbs.md``:
 
 * **ground** (:mod:`labelfactory.lifting.ground`): returns less than ``ground_tolerance`` above
   the estimated ground never support a box (they can only refute one), and every candidate rests

@@ -1,7 +1,7 @@
 """CenterPoint-style centre heatmaps: Gaussian targets, the modified focal loss and peak extraction.
 
 Conventions follow OpenPCDet's ``CenterHead`` / ``centernet_utils`` (see
-``/work/shared/reference/algorithms.md`` §5.1-5.3), quirks included:
+``docs/heads.md``), quirks included:
 
 * the Gaussian radius is CenterNet's three-case formula with its non-standard divisions, fed the box
   length and width **in cells** regardless of yaw, and floored (``int``) before ``max(min_radius, .)``;

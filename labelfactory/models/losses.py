@@ -1,7 +1,7 @@
 """Per-query losses: sigmoid focal classification and masked regression.
 
 The dense heatmap loss lives in :mod:`labelfactory.models.heatmap`; these are the query-level losses
-of the teacher's decoder (TransFusion style, algorithms.md §5.3) and the student's regression.
+of the teacher's decoder (TransFusion style, ``docs/heads.md``) and the student's regression.
 """
 
 from __future__ import annotations
