@@ -4,7 +4,7 @@ Layout of a config file::
 
     [run]        name, dir, shard_size, workers, scheduler, retries, on_error
     [dataset]    kind, root, ... (the kind's keys)  (labelfactory.data.adapters.DatasetConfig)
-    [classes]    split = "novel4" | "novel7" | custom seen/unseen lists
+    [classes]    vocabulary = "nuscenes" | "kitti" | a table; split = "novel4" | "novel7" | seen/unseen
     [holdout]    val_fraction, seed, val_scenes: train/validation split by scene
     [<stage>]    one section per registered stage    (the stage's ``config_type``)
 
@@ -25,7 +25,7 @@ from typing import Any, Literal
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, ValidationError, create_model, model_validator
 
-from labelfactory.classes import Split, get_split
+from labelfactory.classes import DEFAULT_VOCABULARY, Split, Vocabulary, get_vocabulary
 from labelfactory.errors import ConfigError
 
 
@@ -67,9 +67,24 @@ class RunSection(Section):
         return self
 
 
-class ClassesSection(Section):
-    """Seen/unseen split: a named one (``novel4``, ``novel7``) or explicit lists."""
+class VocabularyTable(Section):
+    """A user's own vocabulary (``[classes.vocabulary]``): ``classes`` in order, ``size_priors``
+    class -> [l, w, h] metres for every class, ``half_turn`` / ``headingless`` classes (heading
+    only up to a half turn / none; every other class has a full heading)."""
 
+    name: str = "custom"
+    classes: list[str]
+    size_priors: dict[str, tuple[float, float, float]]
+    half_turn: list[str] = []
+    headingless: list[str] = []
+
+
+class ClassesSection(Section):
+    """The class vocabulary and its seen/unseen split: a named one of the vocabulary (nuscenes:
+    ``novel4``, ``novel7``) or explicit lists."""
+
+    #: "nuscenes" (the default), "kitti", or a table of one's own (classes, size_priors, half_turn, headingless).
+    vocabulary: str | VocabularyTable = DEFAULT_VOCABULARY
     #: a named split: "novel4" (unseen truck, bus, motorcycle, traffic_cone) or "novel7".
     split: str = "novel4"
     #: seen classes (override split; alone: every other class is unseen).
@@ -77,8 +92,19 @@ class ClassesSection(Section):
     #: unseen classes (override split; alone: every other class is seen).
     unseen: list[str] | None = None
 
+    def vocabulary_obj(self) -> Vocabulary:
+        spec = self.vocabulary
+        return get_vocabulary(spec if isinstance(spec, str) else spec.model_dump())
+
     def split_obj(self) -> Split:
-        return get_split(self.split, self.seen, self.unseen)
+        return self.vocabulary_obj().split(self.split, self.seen, self.unseen)
+
+    def hash_view(self) -> dict:
+        """The section as cache keys hash it (the default vocabulary leaves the key as it was)."""
+        data = self.model_dump(mode="json")
+        if data["vocabulary"] == DEFAULT_VOCABULARY:
+            del data["vocabulary"]
+        return data
 
 
 class HoldoutSection(Section):

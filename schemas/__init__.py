@@ -155,7 +155,8 @@ HEATMAP_PROPOSALS = pa.schema(
         field("y", _FLOAT, "BEV centre y of the peak cell in the lidar frame", unit="m"),
         field("class_name", pa.string(), "class of the heatmap peak"),
         field("score", _FLOAT, "peak confidence in [0, 1] (= probs[class])"),
-        field("probs", pa.list_(_FLOAT, 10), "per-class probabilities at the peak cell, labelfactory.classes.CLASSES order"),
+        field("probs", pa.list_(_FLOAT), "per-class probabilities at the peak cell, one per class of the run's "
+              "vocabulary, in its order (length = vocabulary size: 10 for nuscenes)"),
     ]
 )
 

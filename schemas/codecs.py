@@ -26,9 +26,10 @@ from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from labelfactory.boxes import Boxes, object_array
-from labelfactory.classes import CLASS_INDEX, CLASSES
+from labelfactory.classes import CLASSES
 from labelfactory.errors import SchemaError
 from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.schemas import FRAMES, HEATMAP_PROPOSALS, LABELS, PROPOSALS
@@ -165,25 +166,29 @@ def labels_table(frame_id: str, boxes: np.ndarray, classes: Sequence[str], score
 
 
 def heatmap_proposals_table(frame_id: str, centers: np.ndarray, probs: np.ndarray, labels: np.ndarray,
-                            scores: np.ndarray) -> pa.Table:
-    """Rows of ``schemas.HEATMAP_PROPOSALS``: ``centers`` (K, 2) m, ``probs`` (K, C) in
-    :data:`CLASSES` order, ``labels`` (K,) class indices, ``scores`` (K,)."""
+                            scores: np.ndarray, classes: Sequence[str] = CLASSES) -> pa.Table:
+    """Rows of ``schemas.HEATMAP_PROPOSALS``: ``centers`` (K, 2) m, ``probs`` (K, C) over the
+    vocabulary ``classes`` (C names, in order; nuScenes' by default), ``labels`` (K,) class
+    indices, ``scores`` (K,)."""
     k = int(len(labels))
     centers = np.asarray(centers).reshape(k, 2)
-    probs = np.asarray(probs).reshape(k, len(CLASSES))
+    probs = np.asarray(probs).reshape(k, len(classes))
+    offsets = pa.array(np.arange(k + 1, dtype=np.int32) * len(classes))
     return pa.table({
         "frame_id": [frame_id] * k,
         "x": centers[:, 0].astype(np.float32),
         "y": centers[:, 1].astype(np.float32),
-        "class_name": [CLASSES[i] for i in labels],
+        "class_name": [classes[i] for i in labels],
         "score": np.asarray(scores).astype(np.float32),
-        "probs": pa.FixedSizeListArray.from_arrays(pa.array(probs.reshape(-1).astype(np.float32)), len(CLASSES)),
+        "probs": pa.ListArray.from_arrays(offsets, pa.array(probs.reshape(-1).astype(np.float32))),
     }, schema=HEATMAP_PROPOSALS)
 
 
-def heatmap_proposals_from_table(tbl: pa.Table, where: str = "") -> dict[str, np.ndarray]:
+def heatmap_proposals_from_table(tbl: pa.Table, where: str = "", classes: Sequence[str] = CLASSES) -> dict[str, np.ndarray]:
     """One frame's ``HEATMAP_PROPOSALS`` rows -> ``centers`` (K, 2), ``probs`` (K, C), ``scores`` (K,)
-    float32 and ``labels`` (K,) int64 (the keywords of ``HeatmapProposals.from_numpy``)."""
+    float32 and ``labels`` (K,) int64 (the keywords of ``HeatmapProposals.from_numpy``); ``classes``:
+    the vocabulary's C names in order (nuScenes' by default). A row whose ``probs`` length is not C
+    or whose class is not in ``classes`` is an error."""
     missing = [c for c in HEATMAP_PROPOSALS.names if c not in tbl.column_names]
     if missing:
         raise SchemaError(f"table misses heatmap_proposals columns {missing} (has {tbl.column_names})",
@@ -193,7 +198,16 @@ def heatmap_proposals_from_table(tbl: pa.Table, where: str = "") -> dict[str, np
     def column(name: str) -> np.ndarray:
         return np.array(tbl.column(name).to_numpy(zero_copy_only=False), dtype=np.float32).reshape(n)
 
-    probs = np.array(tbl.column("probs").combine_chunks().flatten().to_numpy(zero_copy_only=False), dtype=np.float32)
-    labels = np.array([CLASS_INDEX[c] for c in tbl.column("class_name").to_pylist()], dtype=np.int64)
-    return {"centers": np.stack([column("x"), column("y")], axis=1), "probs": probs.reshape(n, len(CLASSES)),
+    probs_col = tbl.column("probs").combine_chunks()
+    probs = np.array(probs_col.flatten().to_numpy(zero_copy_only=False), dtype=np.float32)
+    index = {c: i for i, c in enumerate(classes)}
+    names = tbl.column("class_name").to_pylist()
+    unknown = sorted({c for c in names if c not in index})
+    lengths = set(pc.list_value_length(probs_col).to_pylist()) if n else set()
+    if unknown or lengths - {len(classes)}:
+        raise SchemaError(f"heatmap proposals of another vocabulary (classes {unknown[:5]}, probs lengths "
+                          f"{sorted(lengths)}) than the run's {len(classes)} classes", where=where or "heatmap proposals",
+                          fix="rerun teacher and teacher_heatmaps with the run's classes.vocabulary")
+    labels = np.array([index[c] for c in names], dtype=np.int64)
+    return {"centers": np.stack([column("x"), column("y")], axis=1), "probs": probs.reshape(n, len(classes)),
             "labels": labels, "scores": column("score")}

@@ -22,7 +22,6 @@ from typing import Any, Literal
 import pyarrow as pa
 from pydantic import Field, create_model, model_validator
 
-from labelfactory.classes import CLASSES
 from labelfactory.config import Section
 from labelfactory.detectors.base import Detector2D, finalize
 from labelfactory.detectors.registry import backends
@@ -68,7 +67,7 @@ def prompted_classes(config: Any) -> tuple[str, ...]:
     """Every class of the run's split (seen and unseen), in vocabulary order."""
     split = config.classes.split_obj()
     wanted = set(split.seen) | set(split.unseen)
-    return tuple(c for c in CLASSES if c in wanted)
+    return tuple(c for c in split.classes if c in wanted)
 
 
 def setup(cfg: Detect2DConfig, config: Any, artifacts: dict[str, Path]) -> Detector2D:

@@ -16,7 +16,8 @@ fine, keeps a cross-camera group to one detection per camera and picks the group
 per-camera box instead of a joint re-search; ``fnp`` is unchanged.
 
 Size priors come from ``gbs.size_priors`` (common-knowledge figures by default; FnP's nuScenes
-means for ``fnp``), never from the data's unseen classes.
+means for ``fnp``), then from the run's vocabulary for classes it does not name, never from the
+data's unseen classes.
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ from labelfactory.schemas import PROPOSALS
 
 def run_frame(ctx: FrameContext[GBSConfig]) -> pa.Table:
     frame = ctx.frame
-    return lift_frame(frame.points(), frame.cameras, ctx.inputs["detect2d"], ctx.cfg, lidar2ego=frame.lidar2ego)
+    cfg = ctx.cfg.with_vocabulary(ctx.split.vocabulary)
+    return lift_frame(frame.points(), frame.cameras, ctx.inputs["detect2d"], cfg, lidar2ego=frame.lidar2ego)
 
 
 STAGE = Stage(name="gbs", version="2", kind="map", config_type=GBSConfig, inputs=("ingest", "detect2d"),

@@ -27,7 +27,7 @@ class PredictConfig(TorchSection):
 
 
 def setup(cfg: PredictConfig, config, artifacts):
-    student = load_artifact(artifacts, "student", "student").to(cfg.torch_device("predict"))
+    student = load_artifact(artifacts, "student", "student", config.classes.vocabulary_obj()).to(cfg.torch_device("predict"))
     return student, InputSpec.for_student(student.cfg)
 
 
@@ -35,7 +35,8 @@ def run_frame(ctx: FrameContext[PredictConfig]) -> pa.Table:
     student, spec = ctx.state
     with autocast(model_device(student), ctx.cfg.precision):
         det = detect(student, collate([make_sample(ctx.frame, spec)]), score_threshold=ctx.cfg.score_threshold)[0]
-    return labels_table(ctx.frame_id, det.boxes, det.class_names, det.scores, "student",
+    names = [student.cfg.vocabulary.classes[i] for i in det.labels.tolist()]
+    return labels_table(ctx.frame_id, det.boxes, names, det.scores, "student",
                         [f"student:{ctx.frame_id}:{k}" for k in range(len(det))], [[] for _ in range(len(det))],
                         velocity=det.velocity)
 

@@ -29,7 +29,7 @@ import numpy as np
 import pyarrow as pa
 from pydantic import Field
 
-from labelfactory.classes import CLASS_INDEX, CLASSES
+from labelfactory.classes import CLASSES
 from labelfactory.boxes import Boxes
 from labelfactory.models import InputSpec, collate, make_local_queries, make_sample, predict
 from labelfactory.models.checkpoint import load_artifact
@@ -51,12 +51,15 @@ class RefineConfig(TorchSection):
 
 
 def setup(cfg: RefineConfig, config, artifacts):
-    teacher = load_artifact(artifacts, "teacher", "teacher").to(cfg.torch_device("refine"))
-    unseen = np.array([CLASS_INDEX[c] for c in config.classes.split_obj().unseen], dtype=np.int64)
+    split = config.classes.split_obj()
+    teacher = load_artifact(artifacts, "teacher", "teacher", split.vocabulary).to(cfg.torch_device("refine"))
+    unseen = np.array([split.vocabulary.index[c] for c in split.unseen], dtype=np.int64)
     return teacher, InputSpec.for_teacher(teacher.cfg), unseen
 
 
-def local_rows(frame_id: str, proposals: Boxes, refined, unseen: np.ndarray, cfg: RefineConfig) -> pa.Table:
+def local_rows(frame_id: str, proposals: Boxes, refined, unseen: np.ndarray, cfg: RefineConfig,
+               classes: tuple[str, ...] = CLASSES) -> pa.Table:
+    """Rows of the locally rectified unseen proposals; ``unseen`` and the labels index ``classes``."""
     keep = refined.in_range
     probs = refined.class_probs[keep]
     if cfg.local_class == "teacher":
@@ -67,14 +70,16 @@ def local_rows(frame_id: str, proposals: Boxes, refined, unseen: np.ndarray, cfg
     gbs = proposals.scores[keep]
     score = {"gbs": gbs, "teacher": p_class, "geometric": np.sqrt(gbs * p_class)}[cfg.local_score]
     ids = proposals.ids[keep]
-    return labels_table(frame_id, refined.boxes[keep], [CLASSES[i] for i in labels], score, "local",
+    return labels_table(frame_id, refined.boxes[keep], [classes[i] for i in labels], score, "local",
                         [f"local:{p}" for p in ids], [[str(p)] for p in ids])
 
 
-def global_rows(frame_id: str, detections, unseen: np.ndarray, cfg: RefineConfig) -> pa.Table:
+def global_rows(frame_id: str, detections, unseen: np.ndarray, cfg: RefineConfig,
+                classes: tuple[str, ...] = CLASSES) -> pa.Table:
+    """Rows of the teacher's global unseen detections; ``unseen`` and the labels index ``classes``."""
     keep = np.flatnonzero(np.isin(detections.labels, unseen) & (detections.scores >= cfg.global_min_score))
     keep = keep[np.argsort(-detections.scores[keep], kind="stable")][: cfg.global_top_k]
-    return labels_table(frame_id, detections.boxes[keep], [CLASSES[i] for i in detections.labels[keep]],
+    return labels_table(frame_id, detections.boxes[keep], [classes[i] for i in detections.labels[keep]],
                         detections.scores[keep], "global", [f"global:{frame_id}:{k}" for k in range(keep.size)],
                         [[] for _ in keep])
 
@@ -83,7 +88,8 @@ def teacher_pass(teacher, spec, frame, proposals: Boxes):
     """One forward pass of the frozen ``teacher`` on ``frame`` with *all* its GBS ``proposals`` as
     local queries (the teacher was trained with every proposal of a frame as context): the frame's
     prediction (``.refined`` row-aligned with ``proposals``, ``.detections``)."""
-    queries = make_local_queries(proposals.boxes, list(proposals.classes), where=f"frame {frame.frame_id}")
+    queries = make_local_queries(proposals.boxes, list(proposals.classes), where=f"frame {frame.frame_id}",
+                                 vocabulary=teacher.cfg.vocabulary)
     return predict(teacher, collate([make_sample(frame, spec, local=queries)]))[0]
 
 
@@ -93,10 +99,12 @@ def run_frame(ctx: FrameContext) -> pa.Table:
     proposals = read_boxes(ctx.inputs["gbs"], source="gbs")
     with autocast(model_device(teacher), cfg.precision):
         pred = teacher_pass(teacher, spec, ctx.frame, proposals)  # only the unseen-class rows are written
-    parts = [global_rows(ctx.frame_id, pred.detections, unseen, cfg)]
-    is_unseen = np.isin(proposals.classes, [CLASSES[i] for i in unseen])
+    classes = teacher.cfg.vocabulary.classes
+    parts = [global_rows(ctx.frame_id, pred.detections, unseen, cfg, classes)]
+    is_unseen = np.isin(proposals.classes, [classes[i] for i in unseen])
     if is_unseen.any():
-        parts.insert(0, local_rows(ctx.frame_id, proposals.select(is_unseen), pred.refined.select(is_unseen), unseen, cfg))
+        parts.insert(0, local_rows(ctx.frame_id, proposals.select(is_unseen), pred.refined.select(is_unseen), unseen, cfg,
+                                   classes))
     return pa.concat_tables(parts)
 
 

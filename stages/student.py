@@ -88,7 +88,8 @@ def training_items(ctx: FitContext, cfg: StudentStageConfig, hpd: bool) -> list[
         items.append(StudentItem(
             frame, np.concatenate([gt.boxes, pseudo.boxes]), [*map(str, gt.classes), *map(str, pseudo.classes)],
             np.concatenate([gt.velocity, np.full((len(pseudo), 2), np.nan)]),
-            HeatmapProposals.from_table(heatmaps[frame.frame_id]) if hpd else None,
+            HeatmapProposals.from_table(heatmaps[frame.frame_id], f"teacher_heatmaps of frame {frame.frame_id}",
+                                        split.vocabulary.classes) if hpd else None,
         ))
     if not items:
         raise StageError("no training frames for the student", where="holdout",
@@ -99,7 +100,7 @@ def training_items(ctx: FitContext, cfg: StudentStageConfig, hpd: bool) -> list[
 def fit(ctx: FitContext) -> None:
     cfg: StudentStageConfig = ctx.cfg
     split = ctx.config.classes.split_obj()
-    mcfg = cfg.model.with_unseen(split.unseen)
+    mcfg = cfg.model.with_unseen(split.unseen, split.vocabulary)
     spec = InputSpec.for_student(mcfg)
     items = training_items(ctx, cfg, mcfg.hpd.enabled)
     model, schedule, log = fit_items(

@@ -33,6 +33,7 @@ from pydantic import Field
 from rich.console import Console
 from rich.progress import track
 
+from labelfactory.classes import NUSCENES, Vocabulary
 from labelfactory.config import Section, canonical_hash
 from labelfactory.data.frame import Frame
 from labelfactory.errors import StageError
@@ -129,12 +130,12 @@ def jittered(gt_boxes: np.ndarray, jitter: LocalJitter, key: str) -> tuple[np.nd
 
 
 def local_queries(frame: Frame, proposals: Boxes, matches, gt, jitter: LocalJitter | None = None,
-                  jitter_gt=None, seed: int = 0) -> LocalQueries:
+                  jitter_gt=None, seed: int = 0, vocabulary: Vocabulary = NUSCENES) -> LocalQueries:
     """Every GBS proposal of the frame as a local query — the same query set the frozen teacher sees
     in ``refine``, so DEC_phi's self-attention context is the same in training and inference — with
     its matched seen GT box (NaN row where unmatched: seen-class proposals learn "background",
     unseen-class ones, never matched, get no local loss), plus ``jitter.copies`` jittered copies of
-    each ``jitter_gt`` box, matched to it."""
+    each ``jitter_gt`` box, matched to it. Class names are encoded into ``vocabulary`` (the run's)."""
     best: dict[str, tuple[float, str]] = {}
     m = matches.to_pydict()
     for pid, gid, iou in zip(m["proposal_id"], m["gt_id"], m["iou"]):
@@ -154,7 +155,7 @@ def local_queries(frame: Frame, proposals: Boxes, matches, gt, jitter: LocalJitt
         boxes, targets = np.concatenate([boxes, extra]), np.concatenate([targets, jitter_gt.boxes[src]])
         classes += [str(jitter_gt.classes[i]) for i in src]
         names += [str(jitter_gt.classes[i]) for i in src]
-    return make_local_queries(boxes, classes, targets, names, where=f"frame {frame.frame_id}")
+    return make_local_queries(boxes, classes, targets, names, where=f"frame {frame.frame_id}", vocabulary=vocabulary)
 
 
 def training_items(ctx: FitContext, cfg: TeacherStageConfig) -> list[TeacherItem]:
@@ -173,7 +174,7 @@ def training_items(ctx: FitContext, cfg: TeacherStageConfig) -> list[TeacherItem
         pseudo = pseudo_labels(proposals, split, cfg.pseudo_min_score, targets.boxes, cfg.max_seen_overlap)
         items.append(TeacherItem(
             frame, np.concatenate([targets.boxes, pseudo.boxes]), [*map(str, targets.classes), *map(str, pseudo.classes)],
-            local_queries(frame, proposals, match[frame.frame_id], gt, cfg.local_jitter, targets, cfg.seed),
+            local_queries(frame, proposals, match[frame.frame_id], gt, cfg.local_jitter, targets, cfg.seed, split.vocabulary),
         ))
     if not items:
         raise StageError("no training frames for the teacher", where="holdout",
@@ -184,7 +185,7 @@ def training_items(ctx: FitContext, cfg: TeacherStageConfig) -> list[TeacherItem
 def fit(ctx: FitContext) -> None:
     cfg: TeacherStageConfig = ctx.cfg
     split = ctx.config.classes.split_obj()
-    mcfg = cfg.model.with_unseen(split.unseen)
+    mcfg = cfg.model.with_unseen(split.unseen, split.vocabulary)
     spec = InputSpec.for_teacher(mcfg)
     items = training_items(ctx, cfg)
     model, schedule, log = fit_items(
@@ -242,7 +243,7 @@ def transfer_calibration(model, items: list[TeacherItem], build, frames_per_batc
     starts = range(0, len(items), frames_per_batch)
     for start in track(starts, "teacher: transfer calibration", disable=not sys.stderr.isatty(), console=Console(stderr=True)):
         parts.append(out_of_fold(model, collate([build(it) for it in items[start:start + frames_per_batch]])))
-    return calibrate(OutOfFold.concat(parts), model.cfg.max_log_scale)
+    return calibrate(OutOfFold.concat(parts), model.cfg.max_log_scale, vocabulary=model.cfg.vocabulary)
 
 
 STAGE = Stage(

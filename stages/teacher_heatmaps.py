@@ -2,7 +2,8 @@
 
 A heatmap proposal is a local maximum of a class heatmap (see :mod:`labelfactory.models.hpd`):
 its BEV centre ``x, y`` (the peak cell's centre, metres, lidar frame), class, peak confidence and
-the full class-probability vector at that cell. Rows follow ``schemas.HEATMAP_PROPOSALS``
+the full class-probability vector at that cell (one value per class of the run's vocabulary,
+in its order). Rows follow ``schemas.HEATMAP_PROPOSALS``
 (``HeatmapProposals.to_table``); the student stage reads them back with
 ``HeatmapProposals.from_table``. Proposals of every class are kept: HPD distils the teacher's
 whole heatmap, seen and unseen channels alike.
@@ -30,7 +31,7 @@ class TeacherHeatmapsConfig(TorchSection):
 
 
 def setup(cfg: TeacherHeatmapsConfig, config, artifacts):
-    teacher = load_artifact(artifacts, "teacher", "teacher").to(cfg.torch_device("teacher_heatmaps"))
+    teacher = load_artifact(artifacts, "teacher", "teacher", config.classes.vocabulary_obj()).to(cfg.torch_device("teacher_heatmaps"))
     return teacher, InputSpec.for_teacher(teacher.cfg)
 
 
@@ -39,10 +40,10 @@ def run_frame(ctx: FrameContext[TeacherHeatmapsConfig]) -> pa.Table:
     teacher, spec = ctx.state
     with autocast(model_device(teacher), cfg.precision):
         pred = predict(teacher, collate([make_sample(ctx.frame, spec)]), num_proposals=cfg.k)[0]
-    return pred.proposals.to_table(ctx.frame_id, cfg.min_score)
+    return pred.proposals.to_table(ctx.frame_id, cfg.min_score, teacher.cfg.vocabulary.classes)
 
 
-STAGE = Stage(name="teacher_heatmaps", version="1", kind="map", config_type=TeacherHeatmapsConfig,
+STAGE = Stage(name="teacher_heatmaps", version="2", kind="map", config_type=TeacherHeatmapsConfig,
               inputs=("ingest", "teacher"), schema=HEATMAP_PROPOSALS, run_frame=run_frame, setup=setup,
               resources_for=lambda cfg: gpu_resources(cfg.device),  # a GPU worker unless device = "cpu"
               description="the frozen teacher's top-K heatmap proposals per frame (for HPD)")

@@ -19,8 +19,9 @@ from typing import Any, Callable, Literal, Protocol, runtime_checkable
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
-from labelfactory.classes import CategoryMap
+from labelfactory.classes import DEFAULT_VOCABULARY, CategoryMap, Vocabulary
 from labelfactory.data.frame import Frame
+from labelfactory.errors import ConfigError
 from labelfactory.registry import registered
 
 #: the kind of a ``[dataset]`` section that names none.
@@ -127,6 +128,17 @@ def _kind_model(kinds: tuple[str, ...]) -> type[BaseModel]:
     return _KIND_MODELS[kinds]
 
 
-def make_adapter(cfg: DatasetConfig) -> Adapter:
-    """Build the adapter of ``cfg.kind`` (a validated config of a registered kind)."""
-    return adapter_kinds()[cfg.kind].build(cfg)
+def make_adapter(cfg: DatasetConfig, vocabulary: Vocabulary | None = None) -> Adapter:
+    """Build the adapter of ``cfg.kind`` (a validated config of a registered kind), its categories
+    mapped into ``vocabulary`` (None: the nuScenes vocabulary). An adapter maps into another
+    vocabulary through its ``for_vocabulary(vocabulary)``; a kind without one is refused with it."""
+    adapter = adapter_kinds()[cfg.kind].build(cfg)
+    if vocabulary is None or vocabulary.name == DEFAULT_VOCABULARY:
+        return adapter
+    remap = getattr(adapter, "for_vocabulary", None)
+    if remap is None:
+        raise ConfigError(f"dataset kind {cfg.kind!r} maps its categories into the {DEFAULT_VOCABULARY} vocabulary only, "
+                          f"not into {vocabulary.name!r}", where="classes.vocabulary",
+                          fix=f"use classes.vocabulary = \"{DEFAULT_VOCABULARY}\" with this dataset, or a dataset kind that "
+                              "maps into other vocabularies (kitti)")
+    return remap(vocabulary)

@@ -14,7 +14,10 @@ Conversions:
   ``inv(R0_rect @ Tr_velo_to_cam)``; the yaw is the LiDAR-frame heading of the object's length
   axis ``(cos ry, 0, -sin ry)``, i.e. ``-ry - pi/2`` up to the small camera/LiDAR misalignment.
 * GT = labels whose type maps to a detection class (``DontCare``/``Misc``/``Tram`` do not);
-  ``num_points`` is counted in the sweep with :func:`count_points_in_boxes`.
+  ``num_points`` is counted in the sweep with :func:`count_points_in_boxes`. With the nuScenes
+  vocabulary (the default) types map through :data:`KITTI_TYPE_MAP` (Van -> car, Cyclist ->
+  bicycle, ...); with any other vocabulary they keep their KITTI names (:data:`KITTI_NATIVE_MAP`,
+  Person_sitting -> Pedestrian), each of which must be a class of that vocabulary.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 
-from labelfactory.classes import CategoryMap
+from labelfactory.classes import DEFAULT_VOCABULARY, NUSCENES, CategoryMap, Vocabulary
 from labelfactory.data.adapters import AdapterKind, DatasetConfig
 from labelfactory.data.checks import check_unique, fingerprint_of, read_image_size, select_cameras
 from labelfactory.data.frame import Camera, Frame, GTBoxes, load_points
@@ -47,6 +50,24 @@ KITTI_TYPE_MAP: dict[str, str | None] = {
     "DontCare": None,
 }
 KITTI_CATEGORIES = CategoryMap("kitti", KITTI_TYPE_MAP, passthrough=False)
+#: KITTI object label type -> class of a KITTI-named vocabulary (``labelfactory.classes.KITTI``).
+KITTI_NATIVE_MAP: dict[str, str | None] = {
+    **KITTI_TYPE_MAP, "Car": "Car", "Van": "Van", "Truck": "Truck", "Pedestrian": "Pedestrian",
+    "Person_sitting": "Pedestrian", "Cyclist": "Cyclist",
+}
+
+
+def kitti_categories(vocabulary: Vocabulary = NUSCENES) -> CategoryMap:
+    """How KITTI types become classes of ``vocabulary``; raises :class:`UnknownClassError` when a
+    non-nuScenes vocabulary lacks one of the KITTI classes (no box is dropped silently)."""
+    if vocabulary.name == DEFAULT_VOCABULARY:
+        return KITTI_CATEGORIES
+    missing = sorted({c for c in KITTI_NATIVE_MAP.values() if c and c not in vocabulary.index})
+    if missing:
+        raise UnknownClassError(f"vocabulary {vocabulary.name!r} has no class for KITTI types {missing}",
+                                where="classes.vocabulary", fix="add them to the vocabulary (or use vocabulary = \"kitti\")")
+    return CategoryMap("kitti", KITTI_NATIVE_MAP, passthrough=False, vocabulary=vocabulary)
+
 #: calibration keys and their value counts; alternatives used by KITTI tracking / raw exports.
 _CALIB_KEYS: dict[str, tuple[tuple[str, ...], int]] = {
     "P2": (("P2",), 12),
@@ -168,8 +189,10 @@ class KittiAdapter:
 
     name = "kitti"
 
-    def __init__(self, root: str | Path, cameras: list[str] | tuple[str, ...] = (), max_frames: int = 0):
-        self._args = (root, list(cameras), max_frames)
+    def __init__(self, root: str | Path, cameras: list[str] | tuple[str, ...] = (), max_frames: int = 0,
+                 vocabulary: Vocabulary = NUSCENES):
+        self._args = (root, list(cameras), max_frames, vocabulary)
+        self.categories = kitti_categories(vocabulary)
         root = Path(root).absolute()
         self.root = next((r for r in (root, root / "training") if (r / "velodyne").is_dir()), None)
         if self.root is None:
@@ -183,6 +206,10 @@ class KittiAdapter:
 
     def __reduce__(self):
         return (type(self), self._args)
+
+    def for_vocabulary(self, vocabulary: Vocabulary) -> "KittiAdapter":
+        """This adapter with its types mapped into ``vocabulary`` (:func:`kitti_categories`)."""
+        return type(self)(*self._args[:3], vocabulary)
 
     def _paths(self, frame_id: str) -> dict[str, Path]:
         if frame_id not in self._known:
@@ -206,7 +233,10 @@ class KittiAdapter:
                 texts[key] = hashlib.sha256(p[key].read_bytes()).hexdigest()
             except OSError:
                 texts[key] = None
-        return fingerprint_of(self.name, {"texts": texts, "cameras": self.cameras}, [p["velodyne"], p["image"]])
+        record = {"texts": texts, "cameras": self.cameras}
+        if self.categories is not KITTI_CATEGORIES:  # the class names GT gets are part of what load returns
+            record["vocabulary"] = self.categories.vocabulary.to_table()
+        return fingerprint_of(self.name, record, [p["velodyne"], p["image"]])
 
     def load(self, frame_id: str) -> Frame:
         p = self._paths(frame_id)
@@ -238,12 +268,11 @@ class KittiAdapter:
         return out
 
     # ----------------------------------------------------------------- helpers
-    @staticmethod
-    def _gt_labels(path: Path) -> list[tuple[KittiLabel, str]]:
+    def _gt_labels(self, path: Path) -> list[tuple[KittiLabel, str]]:
         out = []
         for lb in read_labels(path):
             try:
-                cls = KITTI_CATEGORIES.to_class(lb.type)
+                cls = self.categories.to_class(lb.type)
             except UnknownClassError as exc:
                 raise UnknownClassError(exc.message, where=f"{path}:{lb.line}", fix=exc.fix) from None
             if cls is not None:

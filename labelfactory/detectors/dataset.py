@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from labelfactory.classes import check_class
+from labelfactory.classes import NUSCENES, Vocabulary
 from labelfactory.data.adapters import make_adapter
 from labelfactory.data.frame import Frame
 from labelfactory.detectors.base import Detections2D
@@ -19,8 +19,10 @@ from labelfactory.errors import DataError
 _KEYS = ("camera", "x1", "y1", "x2", "y2", "class_name")
 
 
-def annotations_to_detections(annotations: list[dict], classes: tuple[str, ...], where: str) -> Detections2D:
-    """Validate adapter annotations and keep those of ``classes``. ``where`` names the frame."""
+def annotations_to_detections(annotations: list[dict], classes: tuple[str, ...], where: str,
+                              vocabulary: Vocabulary = NUSCENES) -> Detections2D:
+    """Validate adapter annotations (classes of ``vocabulary``) and keep those of ``classes``.
+    ``where`` names the frame."""
     if not annotations:
         return Detections2D.empty()
     for k, ann in enumerate(annotations):
@@ -29,7 +31,7 @@ def annotations_to_detections(annotations: list[dict], classes: tuple[str, ...],
             raise DataError(f"2D annotation {k} lacks keys {missing} (has {sorted(ann)})", where=where,
                             fix="the adapter's annotations_2d must return dicts with camera, x1, y1, x2, y2, "
                                 "class_name")
-        check_class(ann["class_name"], where=where)
+        vocabulary.check(ann["class_name"], where=where)
     boxes = np.array([[a["x1"], a["y1"], a["x2"], a["y2"]] for a in annotations], dtype=np.float64)
     bad = ~np.all(np.isfinite(boxes), axis=1) | (boxes[:, 2] <= boxes[:, 0]) | (boxes[:, 3] <= boxes[:, 1])
     if bad.any():
@@ -49,14 +51,15 @@ class DatasetDetector:
     apply_nms = False
     version = "gt"
 
-    def __init__(self, adapter, classes: tuple[str, ...]):
+    def __init__(self, adapter, classes: tuple[str, ...], vocabulary: Vocabulary = NUSCENES):
         self.adapter = adapter
         self.classes = tuple(classes)
+        self.vocabulary = vocabulary
         self.name = f"dataset:{getattr(adapter, 'name', type(adapter).__name__)}"
 
     def detect(self, frame: Frame) -> Detections2D:
         where = f"frame {frame.frame_id} (dataset {getattr(self.adapter, 'name', '?')} 2D annotations)"
-        return annotations_to_detections(self.adapter.annotations_2d(frame.frame_id), self.classes, where)
+        return annotations_to_detections(self.adapter.annotations_2d(frame.frame_id), self.classes, where, self.vocabulary)
 
 
 def metadata(dataset_kind: str) -> dict[str, str]:
@@ -65,7 +68,8 @@ def metadata(dataset_kind: str) -> dict[str, str]:
 
 
 def _build(section, classes: tuple[str, ...], config) -> DatasetDetector:
-    return DatasetDetector(make_adapter(config.dataset), classes)
+    vocabulary = config.classes.vocabulary_obj()
+    return DatasetDetector(make_adapter(config.dataset, vocabulary), classes, vocabulary)
 
 
 BACKEND = Backend("dataset", _build, lambda section: metadata("adapter annotations_2d"))

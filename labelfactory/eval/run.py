@@ -15,8 +15,9 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from labelfactory.classes import DEFAULT_VOCABULARY
 from labelfactory.data.rows import gt_table
-from labelfactory.errors import StageError
+from labelfactory.errors import ConfigError, StageError
 from labelfactory.eval.kitti import eval_kitti_run, kitti_table
 from labelfactory.eval.nuscenes import DetectionMetrics, evaluate
 from labelfactory.eval.nuscenes_gt import load_table_gt
@@ -66,7 +67,14 @@ def _copies_note(copies: int, sources: tuple[str, ...], split) -> str:
 
 def eval_stage(config, stage: str, out_dir: Path | None = None, frames: list[str] | None = None,
                exclude_sources: tuple[str, ...] = ("gt",)) -> tuple[DetectionMetrics, dict[str, Path]]:
-    """Evaluate ``stage`` of a run; writes ``metrics.json`` and ``metrics.md`` into ``out_dir``."""
+    """Evaluate ``stage`` of a run; writes ``metrics.json`` and ``metrics.md`` into ``out_dir``.
+    The nuScenes metric knows the nuscenes vocabulary only: another vocabulary is refused."""
+    vocabulary = config.classes.vocabulary_obj()
+    if vocabulary.name != DEFAULT_VOCABULARY:
+        raise ConfigError(f"the nuScenes evaluation scores the {DEFAULT_VOCABULARY} vocabulary's classes only; this run "
+                          f"uses {vocabulary!r}", where="classes.vocabulary",
+                          fix=f"evaluate a run with classes.vocabulary = \"{DEFAULT_VOCABULARY}\" (inspect this run's "
+                              "pool with `labelfactory report`)")
     store = RunStore(config.run.dir)
     frames_tbl = store.read_table("ingest")
     pred = store.read_table(stage)

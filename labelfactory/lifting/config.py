@@ -24,7 +24,7 @@ from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
-from labelfactory.classes import COMMON_SIZE_PRIORS, NUSCENES_MEAN_SIZES
+from labelfactory.classes import COMMON_SIZE_PRIORS, NUSCENES_MEAN_SIZES, Vocabulary
 from labelfactory.config import Section
 from labelfactory.lifting.search_params import SearchParams
 from labelfactory.lifting.gbs_fnp import FnPParams
@@ -89,6 +89,12 @@ class GBSConfig(Section):
         for key, value in PRESET_DEFAULTS[preset].items():
             out.setdefault(key, value)
         return out
+
+    def with_vocabulary(self, vocabulary: Vocabulary) -> GBSConfig:
+        """This config with ``vocabulary``'s size prior for each of its classes ``size_priors`` lacks
+        (``size_priors`` overrides the vocabulary's per class; itself when nothing is missing)."""
+        missing = {c: p for c, p in vocabulary.size_priors.items() if c not in self.size_priors}
+        return self.model_copy(update={"size_priors": {**self.size_priors, **missing}}) if missing else self
 
     def prior(self, class_name: str) -> Size:
         """Size prior (l, w, h) of a class; raises ConfigError naming the key when missing."""

@@ -5,8 +5,8 @@
   (``u' + 0.5 = s (u + 0.5)``).
 * Points become ``(x, y, z, intensity)`` float32 with intensity in [0, 1], cropped to the model grid's
   x/y/z range, and subsampled to ``max_points`` with a generator seeded by the frame id (reproducible).
-* Boxes are ``(N, 7)`` in the box convention with detection-class names
-  (:data:`labelfactory.classes.CLASS_INDEX`); bad values raise :class:`~labelfactory.errors.DataError`
+* Boxes are ``(N, 7)`` in the box convention with class names of the model's vocabulary
+  (``InputSpec.vocabulary``, encoded in its order); bad values raise :class:`~labelfactory.errors.DataError`
   naming the frame.
 
 A :class:`Batch` pads cameras to the largest count of the batch (``camera_valid`` marks real ones)
@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from labelfactory.boxes import Boxes
-from labelfactory.classes import CLASS_INDEX, check_class
+from labelfactory.classes import NUSCENES, Vocabulary
 from labelfactory.data.frame import Camera, Frame
 from labelfactory.data.lidar import lidar_format as get_lidar_format
 from labelfactory.errors import DataError
@@ -40,21 +40,23 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 @dataclass(frozen=True)
 class InputSpec:
     """What a model reads from a frame. ``image_size`` (W, H) or None for no images; ``cameras``
-    restricts to named cameras (None = all, in frame order)."""
+    restricts to named cameras (None = all, in frame order); ``vocabulary``: the classes target
+    names are encoded into (the model's)."""
 
     grid: BEVGrid
     image_size: tuple[int, int] | None = None
     load_points: bool = False
     max_points: int = 60_000
     cameras: tuple[str, ...] | None = None
+    vocabulary: Vocabulary = NUSCENES
 
     @classmethod
     def for_teacher(cls, cfg: TeacherConfig, cameras: tuple[str, ...] | None = None) -> "InputSpec":
-        return cls(cfg.grid, (cfg.image_width, cfg.image_height), cfg.needs_points, cfg.max_points, cameras)
+        return cls(cfg.grid, (cfg.image_width, cfg.image_height), cfg.needs_points, cfg.max_points, cameras, cfg.vocabulary)
 
     @classmethod
     def for_student(cls, cfg: StudentConfig) -> "InputSpec":
-        return cls(cfg.grid, None, True, cfg.max_points)
+        return cls(cfg.grid, None, True, cfg.max_points, vocabulary=cfg.vocabulary)
 
 
 class LocalQueries(Boxes):
@@ -107,8 +109,6 @@ class Batch:
     def __len__(self) -> int:
         return len(self.frame_ids)
 
-    @property
-    def image_size(self) -> tuple[int, int]:
     def to(self, device: torch.device | str) -> "Batch":
         """This batch with its tensors (images, cameras, points, teacher proposals) on ``device``, in
         one copy each; the per-frame numpy targets and local queries stay on the host (the models
@@ -124,6 +124,8 @@ class Batch:
                        camera_valid=move(self.camera_valid), points=move(self.points), point_batch=move(self.point_batch),
                        teacher_proposals=proposals)
 
+    @property
+    def image_size(self) -> tuple[int, int]:
         """(W, H) of the model's input images."""
         if self.images is None:
             raise ValueError("batch has no images")
@@ -133,9 +135,9 @@ class Batch:
 # --------------------------------------------------------------------------- validation
 
 
-def encode_labels(class_names: Sequence[str], where: str) -> np.ndarray:
-    """Detection-class names -> indices into :data:`CLASSES`, (N,) int64; unknown names raise."""
-    return np.asarray([CLASS_INDEX[check_class(str(n), where=where)] for n in class_names], dtype=np.int64)
+def encode_labels(class_names: Sequence[str], where: str, vocabulary: Vocabulary = NUSCENES) -> np.ndarray:
+    """Class names -> indices into ``vocabulary``'s classes, (N,) int64; unknown names raise."""
+    return np.asarray([vocabulary.index[vocabulary.check(str(n), where=where)] for n in class_names], dtype=np.int64)
 
 
 def check_boxes(boxes: np.ndarray, where: str, what: str = "boxes", allow_nan_rows: bool = False) -> np.ndarray:
@@ -162,13 +164,15 @@ def make_local_queries(
     target_boxes: np.ndarray | None = None,
     target_class_names: Sequence[str | None] | None = None,
     where: str = "local queries",
+    vocabulary: Vocabulary = NUSCENES,
 ) -> LocalQueries:
     """Local-stream inputs. ``target_boxes`` (M, 7) holds each proposal's matched seen GT box, a NaN
     row where unmatched; ``target_class_names`` its class (None/"" where unmatched). Without targets
     (inference) every proposal is unmatched. In training, unmatched seen-class proposals are taught
-    "background" and unmatched unseen-class proposals are ignored by the loss."""
+    "background" and unmatched unseen-class proposals are ignored by the loss. Class names are
+    encoded into ``vocabulary`` (the model's)."""
     b = check_boxes(boxes, where, "local boxes")
-    labels = encode_labels(class_names, where)
+    labels = encode_labels(class_names, where, vocabulary)
     if labels.shape[0] != b.shape[0]:
         raise DataError(f"{b.shape[0]} local boxes but {labels.shape[0]} class names", where=where, fix="pass one class per box")
     m = b.shape[0]
@@ -184,7 +188,7 @@ def make_local_queries(
         raise DataError("a matched local target has no class name", where=where, fix="give every matched target its GT class")
     t_labels = np.full(m, -1, np.int64)
     if matched.any():
-        t_labels[matched] = encode_labels([n for n in names if n], where)
+        t_labels[matched] = encode_labels([n for n in names if n], where, vocabulary)
     return LocalQueries(b, labels, t, t_labels, matched)
 
 
@@ -273,7 +277,7 @@ def make_sample(
     vel = np.full((b.shape[0], 2), np.nan) if velocity is None else np.asarray(velocity, np.float64).reshape(-1, 2)
     if vel.shape[0] != b.shape[0]:
         raise DataError(f"{vel.shape[0]} velocities for {b.shape[0]} boxes", where=where, fix="pass one (vx, vy) per box")
-    sample = FrameSample(frame.frame_id, boxes=b, labels=encode_labels(names, where), velocity=vel, local=local,
+    sample = FrameSample(frame.frame_id, boxes=b, labels=encode_labels(names, where, spec.vocabulary), velocity=vel, local=local,
                          teacher_proposals=teacher_proposals)
     if spec.image_size is not None:
         cams = list(frame.cameras) if spec.cameras is None else [frame.camera(n) for n in spec.cameras]
@@ -327,7 +331,8 @@ def collate(samples: Sequence[FrameSample]) -> Batch:
         point_batch = torch.cat([torch.full((p.shape[0],), i, dtype=torch.int64) for i, p in enumerate(pts)])
     proposals = None
     if any(s.teacher_proposals is not None for s in samples):
-        proposals = [s.teacher_proposals or HeatmapProposals.from_numpy(np.zeros((0, 2)), np.zeros((0, len(CLASS_INDEX))),
+        width = next(s.teacher_proposals.probs.shape[1] for s in samples if s.teacher_proposals is not None)
+        proposals = [s.teacher_proposals or HeatmapProposals.from_numpy(np.zeros((0, 2)), np.zeros((0, width)),
                                                                         np.zeros(0), np.zeros(0)) for s in samples]
     return Batch(
         frame_ids=[s.frame_id for s in samples],

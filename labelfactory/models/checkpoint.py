@@ -5,7 +5,9 @@ code that trained it (:func:`load_model`). A *training checkpoint* (``ckpt-<step
 directory) also holds the optimizer state, the torch RNG state and the completed step count, so that
 resuming continues exactly where the run stopped. A fit stage's *artifact* is a folder with the
 model file ``model.pt`` and ``model.json`` (what the stage reports about the training)
-(:func:`save_artifact` / :func:`load_artifact`). Every file is written to a temp name and renamed
+(:func:`save_artifact` / :func:`load_artifact`). A model of a vocabulary other than nuScenes' (the
+default) records it in both files under ``vocabulary`` (its table); loading rebuilds the model over
+it and checks it against the run's. Every file is written to a temp name and renamed
 into place (:func:`labelfactory.store.atomic.atomic_path`); unreadable checkpoints are skipped when
 resuming, falling back to the previous good one.
 """
@@ -20,6 +22,7 @@ from typing import Any
 
 import torch
 
+from labelfactory.classes import DEFAULT_VOCABULARY, NUSCENES, Vocabulary
 from labelfactory.config import canonical_hash
 from labelfactory.errors import StageError
 from labelfactory.models.config import StudentConfig, TeacherConfig
@@ -60,12 +63,19 @@ def save_torch(obj: dict[str, Any], path: str | Path) -> Path:
     return path
 
 
+def _vocabulary_record(model: Model) -> dict[str, Any]:
+    """``{"vocabulary": table}`` for a model of a non-default vocabulary, else nothing."""
+    vocabulary = model.cfg.vocabulary
+    return {} if vocabulary.name == DEFAULT_VOCABULARY else {"vocabulary": vocabulary.to_table()}
+
+
 def save_model(model: Model, path: str | Path) -> Path:
-    """Write ``model`` (kind, config and weights, as host tensors whatever the model's device) to
-    ``path`` atomically."""
+    """Write ``model`` (kind, config, vocabulary unless the default, and weights, as host tensors
+    whatever the model's device) to ``path`` atomically."""
     config = model.cfg.model_dump(mode="json")
     state = {k: v.cpu() for k, v in model.state_dict().items()}
-    return save_torch({"format": MODEL_FORMAT, "kind": model.kind, "config": config, "state_dict": state}, path)
+    return save_torch({"format": MODEL_FORMAT, "kind": model.kind, "config": config, **_vocabulary_record(model),
+                       "state_dict": state}, path)
 
 
 def _read(path: Path) -> dict[str, Any]:
@@ -89,7 +99,8 @@ def load_model(path: str | Path) -> Model:
         raise StageError(f"not a labelfactory model file (format {obj.get('format')!r}, kind {obj.get('kind')!r})", where=path,
                          fix="point to the artifact written by the teacher/student stage")
     cls, cfg_cls = _KINDS[obj["kind"]]
-    model = cls(cfg_cls.model_validate(obj["config"]))
+    vocabulary = Vocabulary.from_table(obj["vocabulary"]) if "vocabulary" in obj else NUSCENES
+    model = cls(cfg_cls.for_vocabulary(vocabulary, obj["config"]))
     try:
         model.load_state_dict(obj["state_dict"])
     except RuntimeError as exc:
@@ -102,13 +113,14 @@ def save_artifact(out_dir: str | Path, model: Model, info: dict) -> Path:
     out_dir = Path(out_dir)
     path = save_model(model, out_dir / MODEL_FILE)
     config = model.cfg.model_dump(mode="json")
-    meta = {"kind": model.kind, "model_config_hash": canonical_hash(config), **info}
+    meta = {"kind": model.kind, "model_config_hash": canonical_hash(config), **_vocabulary_record(model), **info}
     (out_dir / INFO_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True, default=float) + "\n")
     return path
 
 
-def load_artifact(artifacts: dict[str, Path], stage: str, kind: str) -> Model:
-    """The model of upstream fit stage ``stage`` (its ``model.pt``), checked to be a ``kind``."""
+def load_artifact(artifacts: dict[str, Path], stage: str, kind: str, vocabulary: Vocabulary | None = None) -> Model:
+    """The model of upstream fit stage ``stage`` (its ``model.pt``), checked to be a ``kind`` (and,
+    when given, to predict the classes of ``vocabulary``, the run's)."""
     if stage not in artifacts:
         raise StageError(f"no artifact of stage {stage!r} among the inputs", where=stage,
                          fix=f"declare {stage!r} in the stage's inputs")
@@ -116,6 +128,9 @@ def load_artifact(artifacts: dict[str, Path], stage: str, kind: str) -> Model:
     model = load_model(path)
     if model.kind != kind:
         raise StageError(f"expected a {kind} model, found a {model.kind}", where=path, fix=f"rerun the {stage} stage")
+    if vocabulary is not None and model.cfg.vocabulary != vocabulary:
+        raise StageError(f"the {kind} was trained over vocabulary {model.cfg.vocabulary!r}, the run uses {vocabulary!r}",
+                         where=path, fix=f"rerun the {stage} stage with this classes.vocabulary")
     return model
 
 

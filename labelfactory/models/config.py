@@ -6,17 +6,18 @@ key fails naming ``section.key``). Each has one set of defaults, the class's own
 camera BEV + LiDAR occupancy; student: 128 x 128 BEV of 0.8 m, widths 16-32). Named presets:
 ``large()`` (teacher: 128 x 128 BEV of 0.8 m, 224 x 128 images, widths 32-64, camera only; student:
 widths 32-64) and ``tiny()``, the test configuration (32 x 32 BEV, 64 x 32 images, width 8) that
-trains in seconds. Every model predicts all :data:`labelfactory.classes.CLASSES`; ``unseen_classes``
-only selects which class channels get the unseen classification weight.
+trains in seconds. Every model predicts every class of its vocabulary (a private attribute, not a
+field: the nuScenes one unless :meth:`~_DetectorModel.with_unseen` names another; the stages pass
+the run's); ``unseen_classes`` only selects which class channels get the unseen classification weight.
 """
 
 from __future__ import annotations
 
 from typing import Literal, Self
 
-from pydantic import BaseModel, ConfigDict, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, PrivateAttr, ValidationInfo, field_validator, model_validator
 
-from labelfactory.classes import CLASS_INDEX, CLASSES, check_class
+from labelfactory.classes import NUSCENES, Vocabulary
 from labelfactory.models.grid import BEVGrid
 
 
@@ -25,31 +26,48 @@ class _Model(BaseModel):
 
 
 class _DetectorModel(_Model):
-    """What the teacher's and the student's configs share: every class of :data:`CLASSES` is
-    predicted, and the subclass's ``unseen_classes`` get the classification weight ``unseen_cls_weight``."""
+    """What the teacher's and the student's configs share: every class of ``vocabulary`` is
+    predicted (one class channel each, in its order), and the subclass's ``unseen_classes`` get the
+    classification weight ``unseen_cls_weight``."""
+
+    _vocabulary: Vocabulary = PrivateAttr(default=NUSCENES)
 
     @field_validator("unseen_classes", check_fields=False)
     @classmethod
-    def _unseen(cls, names: tuple[str, ...]) -> tuple[str, ...]:
+    def _unseen(cls, names: tuple[str, ...], info: ValidationInfo) -> tuple[str, ...]:
+        vocabulary = (info.context or {}).get("vocabulary", NUSCENES)
         for name in names:
-            check_class(name, where="unseen_classes")
+            vocabulary.check(name, where="unseen_classes")
         return tuple(names)
 
     @property
+    def vocabulary(self) -> Vocabulary:
+        """The classes the model predicts (the nuScenes vocabulary unless set by :meth:`with_unseen`)."""
+        return self._vocabulary
+
+    @property
     def num_classes(self) -> int:
-        return len(CLASSES)
+        return len(self._vocabulary.classes)
 
     def class_weights(self) -> list[float]:
-        """Per-class classification weight over :data:`CLASSES`: ``unseen_cls_weight`` for unseen
+        """Per-class classification weight over the vocabulary: ``unseen_cls_weight`` for unseen
         classes, else 1."""
-        w = [1.0] * len(CLASSES)
+        w = [1.0] * self.num_classes
         for name in self.unseen_classes:
-            w[CLASS_INDEX[name]] = float(self.unseen_cls_weight)
+            w[self._vocabulary.index[name]] = float(self.unseen_cls_weight)
         return w
 
-    def with_unseen(self, unseen_classes) -> Self:
-        """This configuration (validated again) with ``unseen_classes`` set, as the stages train it."""
-        return type(self).model_validate({**self.model_dump(), "unseen_classes": tuple(unseen_classes)})
+    def with_unseen(self, unseen_classes, vocabulary: Vocabulary | None = None) -> Self:
+        """This configuration (validated again) with ``unseen_classes`` set, over ``vocabulary``
+        (default: this one's), as the stages train it."""
+        return self.for_vocabulary(vocabulary or self._vocabulary, {**self.model_dump(), "unseen_classes": tuple(unseen_classes)})
+
+    @classmethod
+    def for_vocabulary(cls, vocabulary: Vocabulary, data: dict) -> Self:
+        """``data`` validated as this configuration over ``vocabulary``."""
+        cfg = cls.model_validate(data, context={"vocabulary": vocabulary})
+        cfg._vocabulary = vocabulary
+        return cfg
 
 
 class TeacherConfig(_DetectorModel):

@@ -15,11 +15,13 @@ Frames are pooled (one sum over all matches of the batch). No match gives a zero
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
 import torch
 
+from labelfactory.classes import CLASSES
 from labelfactory.models.grid import BEVGrid
 from labelfactory.models.heatmap import gather_cells, topk_peaks
 from labelfactory.schemas.codecs import heatmap_proposals_from_table, heatmap_proposals_table
@@ -59,17 +61,18 @@ class HeatmapProposals:
             torch.as_tensor(np.asarray(scores, np.float32)).reshape(-1),
         )
 
-    def to_table(self, frame_id: str, min_score: float = 0.0) -> pa.Table:
-        """Rows of ``schemas.HEATMAP_PROPOSALS`` of the proposals scoring above ``min_score``."""
+    def to_table(self, frame_id: str, min_score: float = 0.0, classes: Sequence[str] = CLASSES) -> pa.Table:
+        """Rows of ``schemas.HEATMAP_PROPOSALS`` of the proposals scoring above ``min_score``;
+        ``classes``: the vocabulary's names in order (the model's ``cfg.vocabulary.classes``)."""
         arrays = self.to_numpy()
         keep = arrays["scores"] > min_score
         return heatmap_proposals_table(frame_id, arrays["centers"][keep], arrays["probs"][keep], arrays["labels"][keep],
-                                       arrays["scores"][keep])
+                                       arrays["scores"][keep], classes)
 
     @classmethod
-    def from_table(cls, tbl: pa.Table, where: str = "") -> "HeatmapProposals":
+    def from_table(cls, tbl: pa.Table, where: str = "", classes: Sequence[str] = CLASSES) -> "HeatmapProposals":
         """One frame's ``schemas.HEATMAP_PROPOSALS`` rows (inverse of :meth:`to_table`)."""
-        return cls.from_numpy(**heatmap_proposals_from_table(tbl, where))
+        return cls.from_numpy(**heatmap_proposals_from_table(tbl, where, classes))
 
 
 def extract_proposals(
@@ -121,14 +124,14 @@ def greedy_match(
     return np.asarray(ti, np.int64), np.asarray(si, np.int64)
 
 
-def hpd_loss(
-    teacher: list[HeatmapProposals],
-    student: list[HeatmapProposals],
 def _host(values: torch.Tensor) -> np.ndarray:
     """A host array of ``values`` (detached, copied off its device): the greedy match runs on the host."""
     return values.detach().cpu().numpy()
 
 
+def hpd_loss(
+    teacher: list[HeatmapProposals],
+    student: list[HeatmapProposals],
     radius: float,
     lambda_prior: float = 1.0,
     lambda_score: float = 1.0,

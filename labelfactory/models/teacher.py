@@ -27,7 +27,7 @@ way SECOND's direction classifier splits it — a residual modulo a half turn (s
 binary "the heading points the other way" logit — because GBS headings are mostly right or
 exactly reversed (a front/back coin flip), which a sin/cos regression averages into nonsense.
 Flip and residual-yaw losses are masked for classes whose heading is undefined
-(:data:`~labelfactory.classes.HEADINGLESS`) or half-turn symmetric (no flip).
+(heading rule ``none`` of the vocabulary) or half-turn symmetric (no flip).
 
 *Transfer probes* (:mod:`labelfactory.models.transfer`, ``transfer_probes``): one small point-only
 correction network per seen class, trained on every other seen class, predicts that class out of
@@ -52,7 +52,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from labelfactory.classes import CLASS_INDEX, CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS
+from labelfactory.classes import Vocabulary
 from labelfactory.models.assign import MatchWeights, hungarian_assign, matching_cost
 from labelfactory.models.batch import Batch, LocalQueries
 from labelfactory.models.box_coder import decode_center, encode_center, encode_correction, long_side_first
@@ -67,10 +67,11 @@ from labelfactory.models.rasterize import box_cells, box_max_pool, window_span
 from labelfactory.models.transfer import TransferCalibration, TransferProbes
 from labelfactory.models.view_transform import lift_heights, lift_to_bev
 
-def heading_masks() -> tuple[torch.Tensor, torch.Tensor]:
-    """Per class (C,) bool: whether the yaw is defined at all, and whether its half turn (flip) is."""
-    yaw = torch.tensor([c not in HEADINGLESS for c in CLASSES])
-    flip = torch.tensor([c not in HEADINGLESS and c not in HALF_TURN_SYMMETRIC for c in CLASSES])
+def heading_masks(vocabulary: Vocabulary) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per class of ``vocabulary`` (C,) bool: whether the yaw is defined at all, and whether its half
+    turn (flip) is."""
+    yaw = torch.tensor([vocabulary.has_heading(c) for c in vocabulary.classes])
+    flip = torch.tensor([vocabulary.has_direction(c) for c in vocabulary.classes])
     return yaw, flip
 
 
@@ -150,14 +151,14 @@ class BEVTeacher(nn.Module):
             self.local_box_head[-1].weight.mul_(0.01)  # start near the identity correction
         self.register_buffer("class_weight", torch.tensor(cfg.class_weights()), persistent=False)
         unseen = torch.zeros(C, dtype=torch.bool)
-        unseen[[CLASS_INDEX[c] for c in cfg.unseen_classes]] = True
+        unseen[[cfg.vocabulary.index[c] for c in cfg.unseen_classes]] = True
         self.register_buffer("unseen_mask", unseen, persistent=False)
-        seen = tuple(i for i, c in enumerate(CLASSES) if c not in cfg.unseen_classes)
+        seen = tuple(i for i, c in enumerate(cfg.vocabulary.classes) if c not in cfg.unseen_classes)
         self.transfer_probes = TransferProbes(ch, seen) if cfg.transfer_probes and len(seen) > 1 else None
         # How much of the probes' correction unseen classes get (center, size, yaw shrinkage, flip
         # threshold): all of it until :meth:`set_transfer` stores a calibration (saved with the weights).
         self.register_buffer("transfer", TransferCalibration().as_tensor())
-        yaw_defined, flip_defined = heading_masks()
+        yaw_defined, flip_defined = heading_masks(cfg.vocabulary)
         self.register_buffer("yaw_defined", yaw_defined, persistent=False)
         self.register_buffer("flip_defined", flip_defined, persistent=False)
         self.register_buffer("footprint_only", ~flip_defined, persistent=False)  # described long_side_first

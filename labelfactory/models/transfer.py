@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS
+from labelfactory.classes import NUSCENES, Vocabulary
 from labelfactory.eval.nuscenes import box_errors, mean_error
 from labelfactory.models.box_coder import apply_correction
 from labelfactory.models.box_points import BoxPointEncoder, BoxPoints
@@ -184,19 +184,21 @@ class OutOfFold:
 
 
 def calibrate(oof: OutOfFold, max_log_scale: float, min_pairs: int = MIN_PAIRS,
-              max_harm: float = MAX_HARM) -> TransferCalibration:
+              max_harm: float = MAX_HARM, vocabulary: Vocabulary = NUSCENES) -> TransferCalibration:
     """Choose the return cover, then the shrinkages and flip threshold of the correction applied on
     top of it, each minimising the class-balanced mean error of the out-of-fold boxes without making
     any held-out class's mean error more than ``max_harm`` (relative) worse than GBS's (module doc;
     the cover has no class-specific part, so every seen class is held out from it). Without any
-    held-out class of ``min_pairs`` pairs nothing is validated, and unseen classes get nothing."""
-    names = [CLASSES[i] for i in oof.labels]
-    counts = {c: int(np.sum(oof.labels == i)) for i, c in enumerate(CLASSES)}
-    voters = [c for c in CLASSES if counts[c] >= min_pairs]
+    held-out class of ``min_pairs`` pairs nothing is validated, and unseen classes get nothing.
+    ``oof.labels`` index ``vocabulary``'s classes."""
+    classes = vocabulary.classes
+    names = [classes[i] for i in oof.labels]
+    counts = {c: int(np.sum(oof.labels == i)) for i, c in enumerate(classes)}
+    voters = [c for c in classes if counts[c] >= min_pairs]
     if not voters:
         return TransferCalibration(0.0, 0.0, 0.0, 1.0, per_class={})
     cls = np.asarray(names, dtype=object)
-    heading = np.array([n not in HEADINGLESS and n not in HALF_TURN_SYMMETRIC for n in names], dtype=bool)
+    heading = np.array([vocabulary.has_direction(n) for n in names], dtype=bool)
 
     def per_class_means(err: np.ndarray) -> np.ndarray:
         return np.array([np.nanmean(err[cls == c]) if np.isfinite(err[cls == c]).any() else np.nan for c in voters])

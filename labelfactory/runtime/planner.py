@@ -57,7 +57,7 @@ class Planner:
         if self._adapter is None:
             from labelfactory.data.adapters import make_adapter
 
-            self._adapter = make_adapter(self.config.dataset)
+            self._adapter = make_adapter(self.config.dataset, self.config.classes.vocabulary_obj())
         return self._adapter
 
     def config_hash(self, stage: Stage) -> str:

@@ -69,16 +69,18 @@ def _rows_of(table: pa.Table, frame_ids: list[str]) -> pa.Table:
 _ADAPTERS: dict[str, object] = {}
 
 
-def _cached_adapter(dataset_cfg, run_token: str):
+def _cached_adapter(dataset_cfg, run_token: str, classes_cfg=None):
     """One adapter per process, run and dataset config: the dataset's tables are parsed once per
-    run on each worker, not once per shard, and never reused by a later run (tables may change)."""
+    run on each worker, not once per shard, and never reused by a later run (tables may change).
+    ``classes_cfg``: the run's classes section (its vocabulary names the GT classes)."""
     from labelfactory.config import canonical_hash
     from labelfactory.data import adapters
 
-    key = canonical_hash([run_token, dataset_cfg.model_dump(mode="json")])
+    vocabulary = None if classes_cfg is None else classes_cfg.vocabulary_obj()
+    key = canonical_hash([run_token, dataset_cfg.model_dump(mode="json"), None if vocabulary is None else vocabulary.to_table()])
     if key not in _ADAPTERS:
         _ADAPTERS.clear()
-        _ADAPTERS[key] = adapters.make_adapter(dataset_cfg)
+        _ADAPTERS[key] = adapters.make_adapter(dataset_cfg, vocabulary)
     return _ADAPTERS[key]
 
 
@@ -86,7 +88,7 @@ def _frame_source(task: ShardTask, cfg, stage: Stage, source: str):
     """Callable frame_id -> Frame: the dataset adapter for the source stage, the source stage's
     rows (the frame index) otherwise."""
     if stage.kind == "source":
-        return _cached_adapter(cfg.dataset, task.run_token).load
+        return _cached_adapter(cfg.dataset, task.run_token, cfg.classes).load
     from labelfactory.data.rows import frame_from_row
     from labelfactory.schemas import FRAMES
 

@@ -6,6 +6,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from labelfactory.config import load_config
 from labelfactory.data.frame import Frame
 from labelfactory.errors import ConfigError, DataError, SchemaError
 from labelfactory.geometry.boxes import count_points_in_boxes
@@ -96,7 +97,7 @@ def test_stage_runs_a_frame(camera, points, tmp_path):
     points.astype(np.float32).tofile(path)
     frame = Frame("f", "s", 0, str(path), "kitti_bin", (camera,))
     dets = detections("f", [("CAM", rect_of(CAR, camera), "car", 0.9)])
-    ctx = FrameContext("f", frame, GBSConfig(), None, {"ingest": pa.table({}), "detect2d": dets}, {})
+    ctx = FrameContext("f", frame, GBSConfig(), load_config(), {"ingest": pa.table({}), "detect2d": dets}, {})
     props = gbs_stage.STAGE.run_frame(ctx)
     assert props.num_rows == 1 and props.schema.equals(PROPOSALS)
     assert gbs_stage.STAGE.name == "gbs" and gbs_stage.STAGE.inputs == ("ingest", "detect2d")
