@@ -7,8 +7,7 @@ extent) scored by objectness (projected fit to the 2D box, share of the frustum'
 the scales are merged by 3D NMS. No size prior, no class knowledge: an extra proposal source,
 measured separately from ``gbs`` (``method = "discovery"``).
 
-Version 2: the shared ground estimate sorts its cells with one float key (ties in a cell's
-lowest returns may resolve differently).
+Why version 2: ``docs/decisions/0002-ground-cell-sort-key.md``.
 """
 
 from __future__ import annotations

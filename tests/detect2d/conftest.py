@@ -1,5 +1,5 @@
 """Tiny randomly initialised OWLv2 / OWL-ViT / Grounding DINO checkpoints, built offline once per
-session (see /work/shared/reference/ovdetector.md §2): no weights are downloaded, but the real
+session (see docs/detectors.md): no weights are downloaded, but the real
 ``from_pretrained(local_files_only=True)``, batching and post-processing code runs."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Heatmap conventions against the reference values of algorithms.md §5.1-5.2."""
+"""Heatmap conventions against the reference values of docs/heads.md ("Centre heatmaps")."""
 
 from __future__ import annotations
 
