@@ -10,10 +10,8 @@ geometric score, combined score, box and the number of LiDAR points inside. ``gb
   (:mod:`labelfactory.lifting.gbs_default`); every detection of a frame is searched in one
   batch (about 2.5x the time of ``fnp``, see ``bench/gbs.py``).
 
-Version 2: the default preset's search runs batched over the frame, ranks exploratory moves by a
-cheap estimate of its objective (accepted moves stay exact), seeds its depth sweep coarse to
-fine, keeps a cross-camera group to one detection per camera and picks the group's best
-per-camera box instead of a joint re-search; ``fnp`` is unchanged.
+Why version 2: ``docs/decisions/0001-gbs-default-batched-search.md`` (the batched search) and
+``0002-ground-cell-sort-key.md``.
 
 Size priors come from ``gbs.size_priors`` (common-knowledge figures by default; FnP's nuScenes
 means for ``fnp``), then from the run's vocabulary for classes it does not name, never from the
