@@ -71,11 +71,8 @@ class LocalJitter(Section):
     the evidence. ``copies`` per GT box; centre noise (m, x/y; a third of it along z), log-size
     noise, yaw noise (rad) and the probability of a heading flip (pi), all zero-mean.
 
-    Off by default: on synthetic novel4 (README, ``report pool``) two copies per box made the first
-    local stream's centre corrections worse on held-out seen classes (0.24 -> 0.29 m) and did not
-    help unseen ones (at 1.6 m BEV cells the pooled box feature cannot localise random offsets);
-    with the box-frame code, flip logit and point encoding they made the unseen paired errors worse
-    again (scale 0.23 -> 0.27, yaw 0.58 -> 0.68 rad).
+    Off by default: on synthetic novel4 it did not help unseen classes and made held-out errors worse
+    (``docs/decisions/0003-local-jitter-off.md``).
     """
 
     copies: int = Field(default=0, ge=0)
