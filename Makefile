@@ -94,6 +94,10 @@ example-nuscenes: $(STAMP)  ## ~1 min: nuScenes-info example (1 real keyframe, S
 bench: $(STAMP)  ## benchmark tables (bench/*.py)
 	for b in bench/*.py; do echo "== $$b"; OMP_NUM_THREADS=1 $(PY) $$b || exit 1; done
 
+.PHONY: bench-scale
+bench-scale: $(STAMP)  ## ~30 min on 2 cores: every stage at nuScenes size (bench/scale.py; ARGS="--frames 8")
+	OMP_NUM_THREADS=1 $(PY) bench/scale.py $(ARGS)
+
 clean:  ## remove RUN
 	rm -rf $(RUN)
 
