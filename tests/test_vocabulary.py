@@ -137,3 +137,18 @@ def test_the_nuscenes_evaluation_refuses_another_vocabulary():
     cfg = load_config(overrides=['classes.vocabulary="kitti"', 'classes.unseen=["Cyclist"]'])
     with pytest.raises(ConfigError, match="nuScenes evaluation scores the nuscenes vocabulary"):
         eval_stage(cfg, "fuse")
+
+
+def test_imported_detections_resolve_into_the_run_vocabulary():
+    from labelfactory.detectors.file import FileConfig, load_index, metadata
+
+    example = REPO / "configs" / "examples" / "kitti"
+    to_kitti = {"car": "Car", "person": "Pedestrian", "bicycle": "Cyclist", "truck": "Truck", "train": "", "misc": ""}
+    cfg = FileConfig(path=str(example / "coco_detections.json"), format="coco", image_map=str(example / "image_map.json"),
+                     class_map=to_kitti)
+    index = load_index(cfg, KITTI)
+    names = {c for cams in index.groups.values() for d in cams.values() for c in d.class_names}
+    assert names and names <= set(KITTI.classes)
+    with pytest.raises(UnknownClassError, match="class_map maps 'car' to unknown class 'Car'"):
+        load_index(cfg)  # the nuScenes vocabulary has no 'Car'
+    assert metadata(cfg)["detections_sha256"] == index.digest  # the file's metadata needs no vocabulary

@@ -31,6 +31,7 @@ from the frame's only in case (``cam_front``) are an error, not zero detections.
 
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass
 from functools import lru_cache
@@ -40,11 +41,12 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from labelfactory.classes import DEFAULT_VOCABULARY, NUSCENES, Vocabulary
 from labelfactory.data.frame import Frame
 from labelfactory.detectors.base import Detections2D, file_digest
 from labelfactory.detectors.formats import ClassResolver, ImageMap, read_coco, read_parquet, read_sam3
 from labelfactory.detectors.registry import Backend
-from labelfactory.errors import ConfigError, DataError, LabelFactoryError
+from labelfactory.errors import ConfigError, DataError, LabelFactoryError, UnknownClassError
 
 log = logging.getLogger(__name__)
 
@@ -96,14 +98,17 @@ class DetectionIndex:
         return sum(len(d) for cams in self.groups.values() for d in cams.values())
 
 
-def load_index(cfg: FileConfig) -> DetectionIndex:
-    """Read and validate the detections file once (cached per file state within a process)."""
+def load_index(cfg: FileConfig, vocabulary: Vocabulary | None = NUSCENES) -> DetectionIndex:
+    """Read and validate the detections file once (cached per file state within a process); class
+    names resolve into ``vocabulary`` (the run's; None: left unchecked, for the file's metadata)."""
     if not cfg.path:
         raise ConfigError("the file backend needs a detections file", where="detect2d.file.path",
                           fix="set detect2d.file.path (and detect2d.file.format)")
     path = Path(cfg.path)
     stamp = _stamp(path) + (_stamp(Path(cfg.image_map)) if cfg.image_map else ())
-    return _load_index_cached(cfg.model_dump_json(), stamp)
+    vocab_json = ("*" if vocabulary is None else "" if vocabulary.name == DEFAULT_VOCABULARY
+                  else json.dumps(vocabulary.to_table(), sort_keys=True))
+    return _load_index_cached(cfg.model_dump_json(), stamp, vocab_json)
 
 
 def _stamp(path: Path) -> tuple:
@@ -130,12 +135,12 @@ class _Parsed:
     simulated: bool = False
 
 
-def _index_coco(cfg: FileConfig, path: Path, image_map: ImageMap | None) -> _Parsed:
+def _index_coco(cfg: FileConfig, path: Path, image_map: ImageMap | None, vocabulary: Vocabulary | None) -> _Parsed:
     if image_map is None:
         raise ConfigError("COCO results need an image map to find each image's frame and camera",
                           where="detect2d.file.image_map",
                           fix='write {"<image file name>": {"frame_id": ..., "camera": ...}} and set its path')
-    rows, listed = read_coco(path, ClassResolver(cfg.class_map, str(path)))
+    rows, listed = read_coco(path, ClassResolver(cfg.class_map, str(path), vocabulary))
     targets = {img: image_map.lookup(img) for img in listed}
     covered: dict[str, set[str]] = {}
     for t in targets.values():
@@ -147,16 +152,16 @@ def _index_coco(cfg: FileConfig, path: Path, image_map: ImageMap | None) -> _Par
     return _Parsed(groups, covered, unmatched, [path], "file:coco")
 
 
-def _index_sam3(cfg: FileConfig, path: Path, image_map: ImageMap | None) -> _Parsed:
-    rows, listed, unmatched, files = read_sam3(path, image_map, cfg.class_map)
+def _index_sam3(cfg: FileConfig, path: Path, image_map: ImageMap | None, vocabulary: Vocabulary | None) -> _Parsed:
+    rows, listed, unmatched, files = read_sam3(path, image_map, cfg.class_map, vocabulary)
     covered: dict[str, set[str]] = {}
     for frame_id, cam in listed:
         covered.setdefault(frame_id, set()).add(cam)
     return _Parsed(rows.grouped(), covered, unmatched, files, "file:sam3")
 
 
-def _index_parquet(cfg: FileConfig, path: Path, image_map: ImageMap | None) -> _Parsed:
-    groups, source, simulated = read_parquet(path, ClassResolver(cfg.class_map, str(path)))
+def _index_parquet(cfg: FileConfig, path: Path, image_map: ImageMap | None, vocabulary: Vocabulary | None) -> _Parsed:
+    groups, source, simulated = read_parquet(path, ClassResolver(cfg.class_map, str(path), vocabulary))
     files = sorted(path.rglob("*.parquet")) if path.is_dir() else [path]
     detector, version = source if source is not None else ("file:parquet", None)
     return _Parsed(groups, None, [], files, detector, version, simulated)
@@ -166,11 +171,12 @@ _READERS = {"coco": _index_coco, "sam3": _index_sam3, "parquet": _index_parquet}
 
 
 @lru_cache(maxsize=8)
-def _load_index_cached(cfg_json: str, stamp: tuple) -> DetectionIndex:
+def _load_index_cached(cfg_json: str, stamp: tuple, vocab_json: str = "") -> DetectionIndex:
     cfg = FileConfig.model_validate_json(cfg_json)
+    vocabulary = None if vocab_json == "*" else Vocabulary.from_table(json.loads(vocab_json)) if vocab_json else NUSCENES
     path = Path(cfg.path)
     image_map = ImageMap(cfg.image_map) if cfg.image_map else None
-    parsed = _READERS[cfg.format](cfg, path, image_map)
+    parsed = _READERS[cfg.format](cfg, path, image_map, vocabulary)
     digest = file_digest(parsed.files)
     if parsed.unmatched:
         log.warning("%s: %d images match no frame/camera in the image map and are ignored: %s%s", path,
@@ -230,7 +236,10 @@ class FileDetector:
 
 
 def metadata(cfg: FileConfig) -> dict[str, str]:
-    index = load_index(cfg)
+    try:
+        index = load_index(cfg)
+    except UnknownClassError:  # a class_map into another vocabulary: the metadata does not need the classes
+        index = load_index(cfg, None)
     return {
         "detector": index.detector,
         "simulated": "true" if index.simulated else "false",
@@ -287,7 +296,7 @@ def _listed_frames(dataset_json: str, stamp: tuple) -> tuple[str, ...] | None:
 
 
 def _build(section, classes: tuple[str, ...], config) -> FileDetector:
-    index = load_index(section.file)
+    index = load_index(section.file, config.classes.vocabulary_obj())
     run_frames = _run_frames(config)
     if run_frames is not None:
         check_run_coverage(index, run_frames, section.file.min_frame_fraction)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labelfactory.classes import CLASS_INDEX
+from labelfactory.classes import NUSCENES, Vocabulary
 from labelfactory.detectors.base import Detections2D
 from labelfactory.errors import ConfigError, DataError, SchemaError, UnknownClassError
 
@@ -49,21 +49,25 @@ class Rows:
 
 
 class ClassResolver:
-    """Source name -> detection class (None = explicitly ignored)."""
+    """Source name -> class of ``vocabulary`` (None = explicitly ignored). ``vocabulary=None`` checks
+    nothing: names come back mapped but unvalidated (for reading a file's metadata only)."""
 
-    def __init__(self, mapping: dict[str, str], where: str):
+    def __init__(self, mapping: dict[str, str], where: str, vocabulary: Vocabulary | None = NUSCENES):
         self.mapping = dict(mapping)
         self.where = where
+        self.index = None if vocabulary is None else vocabulary.index
         for src, dst in self.mapping.items():
-            if dst and dst not in CLASS_INDEX:
+            if dst and self.index is not None and dst not in self.index:
                 raise UnknownClassError(f"class_map maps {src!r} to unknown class {dst!r}", where=self.where,
-                                        fix=f"map to one of {', '.join(CLASS_INDEX)} or to '' to ignore it")
+                                        fix=f"map to one of {', '.join(self.index)} or to '' to ignore it")
 
     def __call__(self, name: str) -> str | None:
         if name in self.mapping:
             return self.mapping[name] or None
+        if self.index is None:
+            return name
         for candidate in (name, name.strip().lower().replace(" ", "_")):
-            if candidate in CLASS_INDEX:
+            if candidate in self.index:
                 return candidate
         raise UnknownClassError(f"category {name!r} is not a detection class", where=self.where,
                                 fix="add it to detect2d.file.class_map (a class name, or '' to ignore it)")
@@ -241,7 +245,7 @@ def sam3_class_mapping(folder: Path, root: Path) -> tuple[dict[str, str], dict[s
     return {}, {}
 
 
-def read_sam3(root: Path, image_map: ImageMap | None, class_map: dict[str, str]):
+def read_sam3(root: Path, image_map: ImageMap | None, class_map: dict[str, str], vocabulary: Vocabulary | None = NUSCENES):
     """SAM3 metadata -> (rows keyed by (frame, camera), covered (frame, camera) pairs, unmatched
     file keys, the metadata files read)."""
     rows = Rows()
@@ -254,7 +258,7 @@ def read_sam3(root: Path, image_map: ImageMap | None, class_map: dict[str, str])
             continue
         listed.add(target)
         prompts, ids = sam3_class_mapping(path.parent.parent, root)
-        resolve = ClassResolver({**prompts, **class_map}, str(path))
+        resolve = ClassResolver({**prompts, **class_map}, str(path), vocabulary)
         raw = read_json(path)
         if not isinstance(raw, dict) or not isinstance(raw.get("instances"), list):
             raise SchemaError("SAM3 metadata must be an object with an 'instances' list", where=path,
