@@ -26,11 +26,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from labelfactory.config import apply_overrides, config_from_dict, config_to_dict
-from labelfactory.errors import StageError
 from labelfactory.eval.nuscenes import DetectionMetrics
 from labelfactory.eval.run import eval_tables
 from labelfactory.eval.tables import comparison_table
-from labelfactory.experiments.pool import val_frames
+from labelfactory.experiments.pool import held_out_frames
 from labelfactory.runtime.runner import Runner
 from labelfactory.store.run import RunStore
 
@@ -144,10 +143,7 @@ def run_ablation(config, variants: tuple[Variant, ...] = VARIANTS, out_dir: Path
     base_seconds = time.time() - t0
     base_store = RunStore(base)
     frames_tbl = base_store.read_table("ingest")
-    frames = val_frames(frames_tbl, config.holdout)
-    if not frames:
-        raise StageError("no held-out frames to evaluate on", where="holdout.val_fraction",
-                         fix="raise holdout.val_fraction or use a dataset with more scenes")
+    frames = held_out_frames(frames_tbl, config.holdout)
     split = config.classes.split_obj()
     results = []
     for variant in variants:

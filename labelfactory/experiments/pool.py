@@ -56,6 +56,15 @@ def val_frames(frames_tbl: pa.Table, holdout) -> list[str]:
             if holdout.is_val(s)]
 
 
+def held_out_frames(frames_tbl: pa.Table, holdout) -> list[str]:
+    """:func:`val_frames`, or a :class:`StageError` naming the fix when no scene is held out."""
+    frames = val_frames(frames_tbl, holdout)
+    if not frames:
+        raise StageError("no held-out frames: every measurement would be on training frames", where="holdout",
+                         fix="list scenes in holdout.val_scenes, raise holdout.val_fraction or use more scenes")
+    return frames
+
+
 def _read(run_dir: Path, stage: str) -> pa.Table:
     return RunStore(run_dir).read_table(stage)
 
@@ -252,10 +261,7 @@ def pool_report(config, out_dir: Path | None = None) -> tuple[str, dict]:
     run_dir = Path(config.run.dir)
     split = config.classes.split_obj()
     frames_tbl = _read(run_dir, "ingest")
-    frames = val_frames(frames_tbl, config.holdout)
-    if not frames:
-        raise StageError("no held-out frames", where="holdout.val_fraction",
-                         fix="raise holdout.val_fraction or use a dataset with more scenes")
+    frames = held_out_frames(frames_tbl, config.holdout)
     gt = gt_table(frames_tbl)
     sources = pool_sources(run_dir, split)
     rows = []

@@ -21,7 +21,6 @@ from pathlib import Path
 import pyarrow.compute as pc
 
 from labelfactory.data.rows import gt_table
-from labelfactory.errors import StageError
 from labelfactory.eval.constants import CVPR_2019_CLASS_RANGE
 from labelfactory.eval.tables import markdown_table
 from labelfactory.store.run import RunStore
@@ -37,15 +36,12 @@ def _fmt(x) -> str:
 def heldout_table(config, out_dir: Path | None = None) -> str:
     """The Markdown table (plus its header lines); also written to ``RUN/reports/heldout.md``."""
     from labelfactory.eval.run import eval_tables
-    from labelfactory.experiments.pool import val_frames
+    from labelfactory.experiments.pool import held_out_frames
     from labelfactory.report import proposal_report
 
     store = RunStore(config.run.dir)
     frames_tbl = store.read_table("ingest")
-    frames = val_frames(frames_tbl, config.holdout)
-    if not frames:
-        raise StageError("no held-out frames: every measurement would be on training frames", where="holdout",
-                         fix="list scenes in holdout.val_scenes (or raise holdout.val_fraction)")
+    frames = held_out_frames(frames_tbl, config.holdout)
     split = config.classes.split_obj()
     scenes = sorted({s for s, f in zip(frames_tbl.column("scene_id").to_pylist(), frames_tbl.column("frame_id").to_pylist())
                      if f in set(frames)})
