@@ -19,11 +19,11 @@ import torch.fx.experimental._config as fx_config
 import labelfactory.models.hpd as hpd_module
 import labelfactory.models.teacher as teacher_module
 from labelfactory.models import (
-    HeatmapProposals, InputSpec, StudentConfig, TeacherConfig, build_model, collate, make_local_queries, make_sample,
+    HeatmapProposals, InputSpec, StudentConfig, TeacherConfig, build_model, collate, make_sample,
 )
 from labelfactory.models.student_decode import detect
 from labelfactory.models.teacher_decode import out_of_fold, predict
-from tests.models.toy import toy_scene
+from tests.models.toy import toy_scene, toy_teacher_batch
 
 META = torch.device("meta")
 
@@ -44,16 +44,6 @@ def shape_only_matchers(monkeypatch):
     monkeypatch.setattr(teacher_module, "matching_cost", cost)
     monkeypatch.setattr(hpd_module, "_host", lambda values: np.ones(tuple(values.shape), np.float32)
                         if values.is_floating_point() else np.zeros(tuple(values.shape), np.int64))
-
-
-def _teacher_batch(cfg):
-    samples = []
-    for seed in (0, 1):
-        frame, boxes, names, images, points = toy_scene(seed, frame_id=f"f{seed}", n=4)
-        targets = np.where(np.array([n == "truck" for n in names])[:, None], np.nan, boxes)
-        local = make_local_queries(boxes + 0.2, names, targets, [None if n == "truck" else n for n in names])
-        samples.append(make_sample(frame, InputSpec.for_teacher(cfg), boxes, names, local=local, images=images, points=points))
-    return collate(samples)
 
 
 def _student_batch(cfg, proposals: bool = False):
@@ -86,7 +76,7 @@ def _host_copy_site(fn) -> str:
 def test_teacher_forward_loss_backward_on_meta(meta_nonzero, shape_only_matchers, lidar):
     cfg = TeacherConfig.tiny(lidar=lidar, unseen_classes=("truck",))
     model = build_model(cfg, 0).to(META)
-    batch = _teacher_batch(cfg).to(META)
+    batch = toy_teacher_batch(cfg).to(META)
     assert batch.points.device == META and batch.images.device == META
     loss, parts = model.training_loss(batch)
     assert {"local_box", "probe_box", "global_box"} <= set(parts)
@@ -105,7 +95,7 @@ def test_student_forward_loss_backward_on_meta(meta_nonzero, shape_only_matchers
 def test_decoding_copies_to_the_host_only_in_the_decode_modules(meta_nonzero):
     cfg = TeacherConfig.tiny(lidar=True, unseen_classes=("truck",))
     teacher = build_model(cfg, 0).to(META)
-    batch = _teacher_batch(cfg)  # on the host: the decoders move it to the model's device
+    batch = toy_teacher_batch(cfg)  # on the host: the decoders move it to the model's device
     assert _host_copy_site(lambda: predict(teacher, batch)) == "teacher_decode.py"
     assert _host_copy_site(lambda: out_of_fold(teacher, batch)) == "teacher_decode.py"
     scfg = StudentConfig.tiny()
@@ -115,7 +105,7 @@ def test_decoding_copies_to_the_host_only_in_the_decode_modules(meta_nonzero):
 
 def test_batch_to_moves_the_tensors_once_and_keeps_the_host_targets():
     cfg = TeacherConfig.tiny(lidar=True)
-    batch = _teacher_batch(cfg)
+    batch = toy_teacher_batch(cfg)
     moved = batch.to(META)
     for name in ("images", "intrinsics", "lidar2cam", "camera_valid", "points", "point_batch"):
         assert getattr(moved, name).device == META, name

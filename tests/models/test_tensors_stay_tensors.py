@@ -6,16 +6,15 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
 import pytest
 import torch
 
 from labelfactory.models import (
-    InputSpec, StudentConfig, TeacherConfig, build_model, collate, make_local_queries, make_sample,
+    InputSpec, StudentConfig, TeacherConfig, build_model, collate, make_sample,
 )
 from labelfactory.models.student_decode import detect
 from labelfactory.models.teacher_decode import predict
-from tests.models.toy import toy_scene
+from tests.models.toy import toy_scene, toy_teacher_batch
 
 MATCHER = "labelfactory.models.assign"
 
@@ -35,20 +34,10 @@ def host_reads(monkeypatch):
     return calls
 
 
-def _teacher_batch(cfg):
-    samples = []
-    for seed in (0, 1):
-        frame, boxes, names, images, points = toy_scene(seed, frame_id=f"f{seed}", n=4)
-        targets = np.where(np.array([n == "truck" for n in names])[:, None], np.nan, boxes)
-        local = make_local_queries(boxes + 0.2, names, targets, [None if n == "truck" else n for n in names])
-        samples.append(make_sample(frame, InputSpec.for_teacher(cfg), boxes, names, local=local, images=images, points=points))
-    return collate(samples)
-
-
 def test_teacher_forward_and_loss_read_nothing_but_the_matcher_cost(host_reads):
     cfg = TeacherConfig.tiny(lidar=True, unseen_classes=("truck",))
     model = build_model(cfg, 0)
-    batch = _teacher_batch(cfg)
+    batch = toy_teacher_batch(cfg)
     model(batch)
     assert host_reads == []
     loss, parts = model.training_loss(batch)

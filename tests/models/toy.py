@@ -10,7 +10,7 @@ import numpy as np
 from labelfactory.classes import CLASS_INDEX
 from labelfactory.data.frame import Camera, Frame
 from labelfactory.geometry.projection import box_to_image_rect
-from labelfactory.models import TrainConfig, build_model, collate, train
+from labelfactory.models import InputSpec, TrainConfig, build_model, collate, make_local_queries, make_sample, train
 
 GROUND_Z = -1.8
 CLASS_COLOURS = {
@@ -103,3 +103,15 @@ def overfit(cfg, frame_sample, steps: int, lr: float):
     model = build_model(cfg, 0)
     batch = collate([frame_sample])
     return model, batch, train(model, [batch], TrainConfig(steps=steps, lr=lr, warmup_steps=5)).history
+
+
+def toy_teacher_batch(cfg):
+    """Two toy frames for the teacher: GT + 0.2 m as local queries, matched to their GT except the
+    trucks' (no target: the unseen-class rule)."""
+    samples = []
+    for seed in (0, 1):
+        frame, boxes, names, images, points = toy_scene(seed, frame_id=f"f{seed}", n=4)
+        targets = np.where(np.array([n == "truck" for n in names])[:, None], np.nan, boxes)
+        local = make_local_queries(boxes + 0.2, names, targets, [None if n == "truck" else n for n in names])
+        samples.append(make_sample(frame, InputSpec.for_teacher(cfg), boxes, names, local=local, images=images, points=points))
+    return collate(samples)
