@@ -85,7 +85,7 @@ class ClassesSection(Section):
 
     #: "nuscenes" (the default), "kitti", or a table of one's own (classes, size_priors, half_turn, headingless).
     vocabulary: str | VocabularyTable = DEFAULT_VOCABULARY
-    #: a named split: "novel4" (unseen truck, bus, motorcycle, traffic_cone) or "novel7".
+    #: a named split of the vocabulary: nuscenes "novel4" (unseen truck, bus, motorcycle, traffic_cone) or "novel7"; kitti has none.
     split: str = "novel4"
     #: seen classes (override split; alone: every other class is unseen).
     seen: list[str] | None = None
