@@ -137,19 +137,33 @@ class Planner:
 
     # ------------------------------------------------------------------ shared
     def scenes(self, plans: Plans) -> dict[str, list[str]]:
-        """Scene id -> its frame ids in time order, from the source stage's shards."""
+        """Scene id -> its frame ids in time order (timestamp, then id), from the source stage's
+        shards. A frame that failed in the source stage has no row, so no scene of its own: it is
+        listed last in the scene of the frame before it in the source order (adapters list frames
+        scene by scene), so that scene's task records it as failed upstream instead of losing it."""
         source = self.dag.source
         recs = self.store.records(source)
         token = tuple((p.shard, recs[p.shard].sha256) for p in plans[source] if p.shard in recs)
         if self._scenes is None or self._scenes[0] != token:
-            rows: list[tuple[str, int, str]] = []
+            timed: dict[str, list[tuple[int, str]]] = {}
+            order: list[tuple[str, str | None]] = []  # (frame, scene or None when it has no row)
             for p in plans[source]:
-                t = pq.read_table(self.store.stage_dir(source) / recs[p.shard].file, columns=["frame_id", "scene_id", "timestamp"])
-                rows += zip(t["scene_id"].to_pylist(), t["timestamp"].to_pylist(), t["frame_id"].to_pylist())
-            scenes: dict[str, list[tuple[int, str]]] = {}
-            for scene, ts, frame in rows:
-                scenes.setdefault(scene or frame, []).append((ts, frame))
-            self._scenes = (token, {s: [f for _, f in sorted(v)] for s, v in scenes.items()})
+                rec = recs[p.shard]
+                t = pq.read_table(self.store.stage_dir(source) / rec.file, columns=["frame_id", "scene_id", "timestamp"])
+                scene_of = {}
+                for scene, ts, frame in zip(t["scene_id"].to_pylist(), t["timestamp"].to_pylist(), t["frame_id"].to_pylist()):
+                    scene_of[frame] = scene or frame
+                    timed.setdefault(scene or frame, []).append((ts, frame))
+                order += [(f, scene_of.get(f)) for f in rec.frames]
+            scenes = {s: [f for _, f in sorted(v)] for s, v in timed.items()}
+            known = [sc for _, sc in order if sc is not None]
+            last = known[0] if known else None
+            for frame, scene in order:
+                if scene is not None:
+                    last = scene
+                elif last is not None:
+                    scenes[last].append(frame)
+            self._scenes = (token, scenes)
         return self._scenes[1]
 
     def _plan_task(self, stage: Stage, plans: Plans, shard: str, frames: list[str]) -> ShardPlan:

@@ -114,16 +114,16 @@ def test_a_swapped_shard_with_an_edited_record_is_recomputed(small_dataset, tmp_
 def test_a_stage_holding_shards_of_two_configs_is_not_read_as_clean(small_dataset, tmp_path):
     run_dir = tmp_path / "run"
     args = set_args(run_dir, small_dataset, shard_size=2)
-    assert invoke("run", *args, "--until", "ingest").exit_code == 0
-    rec_path = run_dir / "ingest" / "_manifest" / "00001.json"
+    assert invoke("run", *args, "--until", "gbs").exit_code == 0
+    rec_path = run_dir / "gbs" / "_manifest" / "00001.json"
     rec = json.loads(rec_path.read_text())
     rec["key"]["config_hash"] = "f" * 64  # as a killed run of another config leaves it
     rec_path.write_text(json.dumps(rec))
     with pytest.raises(Exception, match="2 different configs"):
-        RunStore(run_dir).read_table("ingest")
-    report = invoke("report", "proposals", *args, "--stage", "ingest")
+        RunStore(run_dir).read_table("gbs")
+    report = invoke("report", "proposals", *args, "--stage", "gbs")
     assert report.exit_code != 0 and "different configs" in report.output, report.output
-    shown = invoke("inspect", str(run_dir / "ingest"))
+    shown = invoke("inspect", str(run_dir / "gbs"))
     assert shown.exit_code == 0 and shown.output.count("config hash") == 2 and "WARNING" in shown.output, shown.output
 
 

@@ -78,7 +78,7 @@ def test_driver_sigkill_mid_stage_then_rerun_matches_uninterrupted(where, reques
 
 def test_second_driver_on_the_same_run_is_refused_while_the_first_runs(frame_ids, tiny_dataset, tmp_path):
     faults = Faults(tmp_path / "plan.json", tmp_path / "faults")
-    faults.plan(SLOW_STAGE, "slow", seconds=FRAME_DELAY_S)
+    faults.plan(SLOW_STAGE, "slow", seconds=1.0)  # the first run must outlast the second's start-up on a loaded machine
     env = process_env({fault_hooks.PLAN_ENV: str(faults.plan_path)})
     run_dir = tmp_path / "run"
     cfg = write_config(tmp_path / "run.toml", run_dir, tiny_dataset, shard_size=4)

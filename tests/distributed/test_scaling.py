@@ -14,9 +14,9 @@ def test_ingest_indexes_the_dataset_once_per_process_not_per_shard(tiny_dataset,
     built = []
     real = adapters.make_adapter
 
-    def counting(cfg):
+    def counting(cfg, *args, **kwargs):
         built.append(cfg)
-        return real(cfg)
+        return real(cfg, *args, **kwargs)
 
     monkeypatch.setattr(adapters, "make_adapter", counting)
     runner = Runner(load_config(None, overrides(tmp_path / "run", tiny_dataset, shard_size=2)))
