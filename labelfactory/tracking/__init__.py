@@ -7,4 +7,5 @@
 * :mod:`~labelfactory.tracking.recall`: gap boxes, flicker, track scores.
 * :mod:`~labelfactory.tracking.scene`: the above over one scene (:func:`~labelfactory.tracking.scene.track_scene`).
 * :mod:`~labelfactory.tracking.codec`: ``schemas.TRACKED_LABELS`` rows <-> ``Boxes``.
+* :mod:`~labelfactory.tracking.metrics`: heading reversal, scale and velocity errors for ``report pool``.
 """

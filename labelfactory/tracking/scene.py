@@ -23,7 +23,7 @@ from labelfactory.tracking.recall import RecallConfig, is_flicker, lidar_support
 from labelfactory.tracking.refinement import RefinementConfig, TrackFit, fit_track, height_from_returns
 from labelfactory.tracking.world import to_global, to_lidar, velocity_to_lidar
 
-#: Tolerances below which a refined field counts as unchanged (m, rad, m/s-free, score).
+#: Tolerances below which a refined field counts as unchanged (centre and size m, yaw rad, score).
 _EPS = {"center": 1e-3, "size": 1e-3, "yaw": 1e-3, "score": 1e-6}
 
 

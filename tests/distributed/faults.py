@@ -203,3 +203,20 @@ def installed(plan_path: Path) -> Iterator[None]:
 
 def dask_setup(worker) -> None:  # noqa: ARG001 - dask preload hook
     install()
+
+
+def sigkill_after_first_shard(cmd: list[str], stage_dir: Path, timeout: float = 120.0) -> int:
+    """Start ``cmd`` (a run through a faulty CLI), SIGKILL it as soon as ``stage_dir`` records a
+    shard (or after ``timeout`` s); returns how many shards it had recorded."""
+    import signal
+    import subprocess
+
+    from labelfactory.store.manifest import read_records
+
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None and len(read_records(stage_dir)) < 1:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    return len(read_records(stage_dir))

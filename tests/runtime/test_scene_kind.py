@@ -7,10 +7,8 @@ The stages under test are plugins (tests/runtime/scene_stages.py) registered thr
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
-import time
 
 import pyarrow.compute as pc
 import pytest
@@ -122,7 +120,7 @@ def test_local_cluster_gives_the_same_scene_rows_as_serial(make_config, tmp_path
 def test_sigkill_mid_scene_stage_then_resume_matches_uninterrupted(make_config, tiny_dataset, tmp_path, monkeypatch):
     import tomli_w
 
-    from tests.distributed.faults import PLAN_ENV, Faults
+    from tests.distributed.faults import PLAN_ENV, Faults, sigkill_after_first_shard
 
     _run(make_config(run_dir=tmp_path / "ref"), until="scene_order")
     reference = read_stage(tmp_path / "ref" / "scene_order")
@@ -135,13 +133,7 @@ def test_sigkill_mid_scene_stage_then_resume_matches_uninterrupted(make_config, 
     code = "from tests.distributed import faults; faults.install(); from labelfactory.cli import main; main()"
     cmd = [sys.executable, "-c", code, "run", "--config", str(cfg), "--until", "scene_order"]
     stage_dir = tmp_path / "killed" / "scene_order"
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None and len(read_records(stage_dir)) < 1:
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=30)
-    done = len(read_records(stage_dir))
+    done = sigkill_after_first_shard(cmd, stage_dir)
     assert 0 < done < 3, f"killed with {done} scene shard(s) done"
     faults.clear()
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

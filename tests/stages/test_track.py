@@ -6,10 +6,8 @@ from __future__ import annotations
 
 import logging
 import shutil
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pyarrow as pa
@@ -155,7 +153,7 @@ def test_local_cluster_gives_the_serial_rows(fused, tiny_dataset, tmp_path):
 
 @pytest.mark.slow
 def test_sigkill_mid_track_then_resume_matches_uninterrupted(fused, tiny_dataset, tmp_path, monkeypatch):
-    from tests.distributed.faults import PLAN_ENV, Faults
+    from tests.distributed.faults import PLAN_ENV, Faults, sigkill_after_first_shard
 
     reference = _copy(fused, tmp_path / "ref")
     _run_track(reference, tiny_dataset)
@@ -166,13 +164,7 @@ def test_sigkill_mid_track_then_resume_matches_uninterrupted(fused, tiny_dataset
     code = "from tests.distributed import faults; faults.install(); from labelfactory.cli import main; main()"
     cmd = [sys.executable, "-c", code, "run", "--until", "track", *set_args(killed, tiny_dataset)]
     stage_dir = killed / "track"
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None and len(read_records(stage_dir)) < 1:
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=30)
-    done = len(read_records(stage_dir))
+    done = sigkill_after_first_shard(cmd, stage_dir)
     assert 0 < done < 3, f"killed with {done} scene shard(s) done"
     faults.clear()
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
