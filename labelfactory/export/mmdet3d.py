@@ -3,7 +3,7 @@
 Writes ``labelfactory_infos_<stage>.pkl``, the layout of mmdetection3d's nuScenes infos (and
 what :class:`labelfactory.data.nuscenes_info.NuScenesInfoAdapter` reads):
 
-* ``metainfo``: ``categories`` {detection class: label} in :data:`labelfactory.classes.CLASSES`
+* ``metainfo``: ``categories`` {detection class: label} in the run's vocabulary
   order, ``dataset`` "labelfactory", ``info_version`` "1.1".
 * one ``data_list`` entry per frame: ``token`` (frame id), ``sample_idx``, ``scene_token``,
   ``timestamp`` (s), ``ego2global`` (4x4), ``lidar_points`` {``lidar_path`` (absolute),
@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 
-from labelfactory.classes import CLASS_INDEX, CLASSES
 from labelfactory.data.lidar import lidar_format
 from labelfactory.export import ExportFormat
 from labelfactory.export.pool import Pool, points_in
@@ -37,6 +36,7 @@ def _matrix(m: np.ndarray) -> list[list[float]]:
 
 
 def write(pool: Pool, out_dir: Path) -> list[Path]:
+    vocabulary = pool.config.classes.vocabulary_obj()
     data_list = []
     for k, (frame, b) in enumerate(pool):
         counts = points_in(frame, b)
@@ -51,13 +51,13 @@ def write(pool: Pool, out_dir: Path) -> list[Path]:
             "images": {c.name: {"img_path": str(c.image_path), "cam2img": _matrix(c.K), "lidar2cam": _matrix(c.lidar2cam),
                                 "height": int(c.height), "width": int(c.width)} for c in frame.cameras},
             "instances": [{
-                "bbox_3d": b.boxes[i].tolist(), "bbox_label_3d": CLASS_INDEX[str(b.classes[i])], "bbox_3d_isvalid": True,
+                "bbox_3d": b.boxes[i].tolist(), "bbox_label_3d": vocabulary.index[vocabulary.check(str(b.classes[i]), where=f"frame {frame.frame_id}")], "bbox_3d_isvalid": True,
                 "velocity": b.velocity[i].tolist(), "num_lidar_pts": int(counts[i]), "num_radar_pts": 0,
                 "score": float(b.scores[i]),
             } for i in range(len(b))],
             "cam_instances": {},
         })
-    info = {"metainfo": {"categories": {c: i for i, c in enumerate(CLASSES)}, "dataset": "labelfactory",
+    info = {"metainfo": {"categories": {c: i for i, c in enumerate(vocabulary.classes)}, "dataset": "labelfactory",
                          "info_version": "1.1"}, "data_list": data_list}
     path = out_dir / f"labelfactory_infos_{pool.stage}.pkl"
     with open(path, "wb") as fh:
