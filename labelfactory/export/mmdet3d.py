@@ -40,6 +40,7 @@ def write(pool: Pool, out_dir: Path) -> list[Path]:
     data_list = []
     for k, (frame, b) in enumerate(pool):
         counts = points_in(frame, b)
+        labels = [vocabulary.index[vocabulary.check(str(c), where=f"frame {frame.frame_id}")] for c in b.classes]
         data_list.append({
             "sample_idx": k,
             "token": frame.frame_id,
@@ -51,7 +52,7 @@ def write(pool: Pool, out_dir: Path) -> list[Path]:
             "images": {c.name: {"img_path": str(c.image_path), "cam2img": _matrix(c.K), "lidar2cam": _matrix(c.lidar2cam),
                                 "height": int(c.height), "width": int(c.width)} for c in frame.cameras},
             "instances": [{
-                "bbox_3d": b.boxes[i].tolist(), "bbox_label_3d": vocabulary.index[vocabulary.check(str(b.classes[i]), where=f"frame {frame.frame_id}")], "bbox_3d_isvalid": True,
+                "bbox_3d": b.boxes[i].tolist(), "bbox_label_3d": labels[i], "bbox_3d_isvalid": True,
                 "velocity": b.velocity[i].tolist(), "num_lidar_pts": int(counts[i]), "num_radar_pts": 0,
                 "score": float(b.scores[i]),
             } for i in range(len(b))],
