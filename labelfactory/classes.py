@@ -141,8 +141,13 @@ class Vocabulary:
             raise UnknownClassError(
                 f"size_priors must name exactly the vocabulary's classes (missing {missing}, not classes {extra})",
                 where=where, fix="give classes.vocabulary.size_priors = { <class> = [l, w, h], ... } for every class")
-        return cls(name, classes, tuple(tuple(float(v) for v in priors[c]) for c in classes),
-                   frozenset(table.get("half_turn", ())), frozenset(table.get("headingless", ())))
+        vocabulary = cls(name, classes, tuple(tuple(float(v) for v in priors[c]) for c in classes),
+                         frozenset(table.get("half_turn", ())), frozenset(table.get("headingless", ())))
+        registered = VOCABULARIES.get(name)
+        if registered is not None and (vocabulary.to_table() != registered.to_table()):
+            raise UnknownClassError(f"a vocabulary table of its own may not take the registered name {name!r}",
+                                    where=where, fix=f'rename it, or write classes.vocabulary = "{name}"')
+        return registered or vocabulary
 
 
 def get_vocabulary(spec: str | Mapping[str, Any] | Vocabulary = DEFAULT_VOCABULARY) -> Vocabulary:

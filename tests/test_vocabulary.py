@@ -54,6 +54,9 @@ def test_user_vocabulary_from_a_table_round_trips():
     vocab = get_vocabulary(USER_TABLE)
     assert vocab.name == "rig" and vocab.classes == ("robot", "cart") and vocab.heading("cart") == "none"
     assert Vocabulary.from_table(vocab.to_table()) == vocab
+    assert Vocabulary.from_table(KITTI.to_table()) is KITTI  # a registered vocabulary's table is that vocabulary
+    with pytest.raises(UnknownClassError, match="may not take the registered name 'kitti'"):
+        get_vocabulary({**USER_TABLE, "name": "kitti"})
     with pytest.raises(UnknownClassError, match="size_priors must name exactly"):
         get_vocabulary({**USER_TABLE, "size_priors": {"robot": [1, 1, 1]}})
     with pytest.raises(UnknownClassError, match="listed twice"):
