@@ -41,7 +41,7 @@ class Vocabulary:
     ``classes``: names in order (index i = class channel i). ``priors``: (l, w, h) metres per class,
     in ``classes`` order. ``half_turn`` / ``headingless``: classes whose heading is defined only up
     to a half turn / not at all (every other class has a full heading). ``splits``: named splits,
-    name -> (seen, unseen).
+    (name, seen, unseen) triples. ``index``: class -> position (derived).
     """
 
     name: str
