@@ -124,7 +124,8 @@ class Vocabulary:
 
     def to_table(self) -> dict[str, Any]:
         """The vocabulary as a ``[classes.vocabulary]`` table (inverse of :meth:`from_table`)."""
-        return {"name": self.name, "classes": list(self.classes), "size_priors": {c: list(p) for c, p in zip(self.classes, self.priors)},
+        priors = {c: list(p) for c, p in zip(self.classes, self.priors)}
+        return {"name": self.name, "classes": list(self.classes), "size_priors": priors,
                 "half_turn": sorted(self.half_turn), "headingless": sorted(self.headingless)}
 
     @classmethod
@@ -220,41 +221,31 @@ CLASSES: tuple[str, ...] = (
 )
 CLASS_INDEX: dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
 
-#: Common-knowledge object sizes (l, w, h) in metres: typical manufacturer / road-code figures,
-#: *not* statistics of any annotated dataset, so unseen classes get no label leak. Sources:
+#: Two sets of sizes (l, w, h) in metres per nuScenes class: common-knowledge figures
+#: (:data:`COMMON_SIZE_PRIORS`, the nuScenes vocabulary's priors): typical manufacturer / road-code
+#: figures, *not* statistics of any annotated dataset, so unseen classes get no label leak. Sources:
 #: a mid-size sedan (~4.5 x 1.8 x 1.5 m), a rigid delivery truck (~7 x 2.5 x 3 m), a 12 m city
 #: bus (2.55 m wide, 3.2 m high, EU limits), a semi-trailer (~12 x 2.55 x 3.8 m), a compact
 #: excavator/loader (~6 x 2.8 x 3 m), an adult (~0.6 x 0.6 x 1.75 m), a motorcycle (~2.1 x 0.8 x
 #: 1.4 m with rider), a bicycle (~1.75 x 0.6 x 1.3 m with rider), a 70 cm road cone (0.4 x 0.4 x
 #: 0.75 m incl. base) and a jersey/plastic road barrier element (~2 m long, 0.6 m deep, 1 m high).
-COMMON_SIZE_PRIORS: dict[str, tuple[float, float, float]] = {
-    "car": (4.5, 1.85, 1.55),
-    "truck": (7.0, 2.5, 3.0),
-    "bus": (11.5, 2.55, 3.2),
-    "trailer": (12.0, 2.55, 3.8),
-    "construction_vehicle": (6.0, 2.8, 3.0),
-    "pedestrian": (0.6, 0.6, 1.75),
-    "motorcycle": (2.1, 0.8, 1.4),
-    "bicycle": (1.75, 0.6, 1.3),
-    "traffic_cone": (0.4, 0.4, 0.75),
-    "barrier": (0.6, 2.0, 1.0),
+#: And nuScenes train-set mean sizes (OpenPCDet anchors, :data:`NUSCENES_MEAN_SIZES`), used only by
+#: the FnP-faithful GBS preset for comparison with the paper: they leak unseen-class statistics.
+_NUSCENES_SIZES: dict[str, tuple[Size, Size]] = {
+    # class: (common knowledge, nuScenes train mean)
+    "car": ((4.5, 1.85, 1.55), (4.63, 1.97, 1.74)),
+    "truck": ((7.0, 2.5, 3.0), (6.93, 2.51, 2.84)),
+    "bus": ((11.5, 2.55, 3.2), (10.5, 2.94, 3.47)),
+    "trailer": ((12.0, 2.55, 3.8), (12.29, 2.90, 3.87)),
+    "construction_vehicle": ((6.0, 2.8, 3.0), (6.37, 2.85, 3.19)),
+    "pedestrian": ((0.6, 0.6, 1.75), (0.73, 0.67, 1.77)),
+    "motorcycle": ((2.1, 0.8, 1.4), (2.11, 0.77, 1.47)),
+    "bicycle": ((1.75, 0.6, 1.3), (1.70, 0.60, 1.28)),
+    "traffic_cone": ((0.4, 0.4, 0.75), (0.41, 0.41, 1.07)),
+    "barrier": ((0.6, 2.0, 1.0), (0.50, 2.53, 0.98)),
 }
-
-#: nuScenes train-set mean sizes (OpenPCDet anchors), used only by the FnP-faithful GBS preset
-#: for comparison with the paper. They leak unseen-class statistics; the default preset uses
-#: :data:`COMMON_SIZE_PRIORS`.
-NUSCENES_MEAN_SIZES: dict[str, tuple[float, float, float]] = {
-    "car": (4.63, 1.97, 1.74),
-    "truck": (6.93, 2.51, 2.84),
-    "construction_vehicle": (6.37, 2.85, 3.19),
-    "bus": (10.5, 2.94, 3.47),
-    "trailer": (12.29, 2.90, 3.87),
-    "barrier": (0.50, 2.53, 0.98),
-    "motorcycle": (2.11, 0.77, 1.47),
-    "bicycle": (1.70, 0.60, 1.28),
-    "pedestrian": (0.73, 0.67, 1.77),
-    "traffic_cone": (0.41, 0.41, 1.07),
-}
+COMMON_SIZE_PRIORS: dict[str, Size] = {c: sizes[0] for c, sizes in _NUSCENES_SIZES.items()}
+NUSCENES_MEAN_SIZES: dict[str, Size] = {c: sizes[1] for c, sizes in _NUSCENES_SIZES.items()}
 
 #: Classes whose heading is defined only up to a half turn (nuScenes AOE uses period pi).
 HALF_TURN_SYMMETRIC: frozenset[str] = frozenset({"barrier"})
