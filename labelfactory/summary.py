@@ -47,7 +47,7 @@ def interrupted(runner, signal_name: str, config_path=None) -> list[str]:
     stage = runner.current_stage or "?"
     kept = []
     if stage in runner.stages and runner.stages[stage].kind != "fit":
-        kept.append(f"{len(store.records(stage))} finished shard(s) of {stage}")
+        kept.append(f"{store.finished_shards(stage)} finished shard(s) of {stage}")
     for name, st in runner.stages.items():
         step = store.latest_checkpoint_step(name) if st.kind == "fit" else None
         if step is not None and (name == stage or not store.has_output(name)):

@@ -202,6 +202,12 @@ class RunStore:
     def records(self, stage: str) -> dict[str, ShardRecord]:
         return read_records(self.stage_dir(stage))
 
+    def finished_shards(self, stage: str) -> int:
+        """Shards of ``stage`` recorded and renamed into place (a kill between a shard's record and
+        its rename leaves a record without a file: not finished, recomputed on the next run)."""
+        d = self.stage_dir(stage)
+        return sum((d / r.file).is_file() for r in self.records(stage).values())
+
     def has_output(self, stage: str) -> bool:
         d = self.stage_dir(stage)
         return d.is_dir() and (any(is_shard_file(p.name) for p in d.iterdir()) or (d / ARTIFACT).is_dir())

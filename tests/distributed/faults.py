@@ -205,18 +205,34 @@ def dask_setup(worker) -> None:  # noqa: ARG001 - dask preload hook
     install()
 
 
-def sigkill_after_first_shard(cmd: list[str], stage_dir: Path, timeout: float = 120.0) -> int:
-    """Start ``cmd`` (a run through a faulty CLI), SIGKILL it as soon as ``stage_dir`` records a
-    shard (or after ``timeout`` s); returns how many shards it had recorded."""
+
+#: The CLI with the fault hooks installed: ``[sys.executable, "-c", FAULTY_CLI, *cli_args]``.
+FAULTY_CLI = "from tests.distributed import faults; faults.install(); from labelfactory.cli import main; main()"
+
+
+def kill_then_resume(cli_args: list[str], stage_dir: Path, faults: "Faults", shards: int,
+                     timeout: float = 120.0) -> tuple[int, str]:
+    """Run the CLI with ``cli_args`` under the planned faults, SIGKILL it as soon as ``stage_dir``
+    records a shard (asserting it had done some but not all ``shards``), clear the faults and run
+    it again to the end (asserting success). Returns (shards done before the kill, the resumed
+    run's stderr)."""
     import signal
     import subprocess
+    import sys
 
     from labelfactory.store.manifest import read_records
+    from tests.distributed.pipeline import finished_shards
 
+    cmd = [sys.executable, "-c", FAULTY_CLI, *cli_args]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and proc.poll() is None and len(read_records(stage_dir)) < 1:
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
-    return len(read_records(stage_dir))
+    done = finished_shards(stage_dir)
+    assert 0 < done < shards, f"killed with {done} of {shards} shard(s) done"
+    faults.clear()
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    return done, out.stderr

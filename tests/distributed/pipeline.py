@@ -104,6 +104,12 @@ def assert_same_rows(run_dir: Path, reference: dict[str, pa.Table], stages: tupl
         assert tables_equal(got, ref), f"{stage}: rows differ from the serial run"
 
 
+def finished_shards(stage_dir: Path) -> int:
+    """Shards of a stage that are finished: recorded and renamed into place (a shard's record is
+    written just before its file is renamed, so a kill in between leaves a record without a file)."""
+    return sum((Path(stage_dir) / rec.file).is_file() for rec in read_records(stage_dir).values())
+
+
 def assert_no_duplicates(run_dir: Path, stage: str, frames: list[str]) -> None:
     """Each frame belongs to exactly one shard record, and every frame of ``frames`` is covered."""
     covered = [f for rec in read_records(run_dir / stage).values() for f in rec.frames]

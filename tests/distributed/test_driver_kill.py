@@ -19,7 +19,8 @@ from labelfactory.store.manifest import read_records
 from tests.distributed import faults as fault_hooks
 from tests.distributed.cluster import process_env
 from tests.distributed.faults import Faults
-from tests.distributed.pipeline import SLOW_STAGE, assert_no_duplicates, assert_same_rows, closure, temp_leftovers, write_config
+from tests.distributed.pipeline import (SLOW_STAGE, assert_no_duplicates, assert_same_rows, closure, finished_shards, temp_leftovers,
+                                        write_config)
 
 pytestmark = pytest.mark.distributed
 FRAME_DELAY_S = 0.25  # per frame of SLOW_STAGE, so the stage is long enough to be interrupted
@@ -58,7 +59,7 @@ def test_driver_sigkill_mid_stage_then_rerun_matches_uninterrupted(where, reques
             proc.wait(timeout=30)
         if c is not None:
             c.wait_for(c.idle, what="the killed driver's orphaned tasks to finish")
-        done = len(read_records(stage_dir))
+        done = finished_shards(stage_dir)
         if 0 < done < total:
             break
         shutil.rmtree(run_dir, ignore_errors=True)

@@ -13,7 +13,7 @@ import pytest
 from labelfactory.store.manifest import read_records
 from tests.distributed.cluster import process_env
 from tests.distributed.faults import PLAN_ENV, Faults
-from tests.distributed.pipeline import invoke, write_config
+from tests.distributed.pipeline import finished_shards, invoke, write_config
 
 STAGE = "gbs"
 
@@ -39,7 +39,7 @@ def test_a_signal_mid_stage_says_what_was_kept_and_how_to_resume(sig, code, tiny
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == code, err
-    kept = len(read_records(stage_dir))
+    kept = finished_shards(stage_dir)
     assert f"interrupted ({sig.name}) during {STAGE}: kept {kept} finished shard(s) of {STAGE}" in err, err
     assert f"resume with: labelfactory run -c {cfg}" in err
     assert "Traceback" not in err

@@ -13,6 +13,7 @@ import pytest
 
 from labelfactory.store.manifest import read_records
 from labelfactory.store.shards import read_stage
+from tests.distributed.pipeline import finished_shards
 from tests.tables import tables_equal
 
 
@@ -47,7 +48,7 @@ def test_sigkill_mid_stage_then_resume_matches_uninterrupted(tiny_dataset, tmp_p
             time.sleep(0.002)
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-        done = len(read_records(stage_dir))
+        done = finished_shards(stage_dir)
         if 0 < done < total:
             break
         import shutil
