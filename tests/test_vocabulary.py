@@ -155,3 +155,12 @@ def test_imported_detections_resolve_into_the_run_vocabulary():
     with pytest.raises(UnknownClassError, match="class_map maps 'car' to unknown class 'Car'"):
         load_index(cfg)  # the nuScenes vocabulary has no 'Car'
     assert metadata(cfg)["detections_sha256"] == index.digest  # the file's metadata needs no vocabulary
+
+
+def test_prompt_names_are_classes_of_the_run_vocabulary():
+    from labelfactory.detectors.prompts import QuerySet
+
+    q = QuerySet.build(("Car", "Pedestrian"), ["a photo of a {name}"], {"Pedestrian": "person"}, KITTI)
+    assert q.queries == ("a photo of a Car", "a photo of a person")
+    with pytest.raises(UnknownClassError, match="detect2d.prompt_names"):
+        QuerySet.build(("Car",), ["a {name}"], {"pedestrian": "person"}, KITTI)

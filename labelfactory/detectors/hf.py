@@ -30,6 +30,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from labelfactory.classes import NUSCENES, Vocabulary
 from labelfactory.data.frame import Camera, Frame
 from labelfactory.detectors.base import Detections2D
 from labelfactory.detectors.prompts import Caption, QuerySet
@@ -135,7 +136,7 @@ class HFDetector:
     apply_nms = True
 
     def __init__(self, cfg: HFConfig, classes: tuple[str, ...], templates: list[str], caption_template: str,
-                 names: dict[str, str] | None = None):
+                 names: dict[str, str] | None = None, vocabulary: Vocabulary = NUSCENES):
         torch, transformers = _import_transformers()
         self.torch = torch
         self.cfg = cfg
@@ -153,10 +154,10 @@ class HFDetector:
             raise ConfigError(f"cannot load the model from {path}: {exc}", where="detect2d.hf.model_path",
                               fix=GET_WEIGHTS_FIX) from None
         if self.model_type == "grounding-dino":
-            self.caption = Caption.build(tuple(classes), caption_template, names)
+            self.caption = Caption.build(tuple(classes), caption_template, names, vocabulary)
             self._positive_map = self._caption_positive_map()
         else:
-            self.queries = QuerySet.build(tuple(classes), templates, names)
+            self.queries = QuerySet.build(tuple(classes), templates, names, vocabulary)
             self._check_query_lengths()
 
     # -- prompts -------------------------------------------------------------------------------
@@ -256,7 +257,8 @@ def metadata(cfg: HFConfig) -> dict[str, str]:
 
 
 def _build(section, classes: tuple[str, ...], config) -> HFDetector:
-    return HFDetector(section.hf, classes, section.prompt_templates, section.caption_template, section.prompt_names)
+    return HFDetector(section.hf, classes, section.prompt_templates, section.caption_template, section.prompt_names,
+                      config.classes.vocabulary_obj())
 
 
 def external_inputs(section) -> list[str]:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from labelfactory.classes import check_class
+from labelfactory.classes import NUSCENES, Vocabulary
 from labelfactory.errors import ConfigError
 
 NAME_FIELD = "{name}"
@@ -31,11 +31,13 @@ def check_template(template: str, key: str) -> str:
     return template
 
 
-def display_names(classes: tuple[str, ...], names: dict[str, str] | None = None) -> dict[str, str]:
-    """Class -> the words used for it in prompts (override, else humanised)."""
+def display_names(classes: tuple[str, ...], names: dict[str, str] | None = None,
+                  vocabulary: Vocabulary = NUSCENES) -> dict[str, str]:
+    """Class -> the words used for it in prompts (override, else humanised); override keys must
+    be classes of ``vocabulary`` (the run's)."""
     names = dict(names or {})
     for cls in names:
-        check_class(cls, where="detect2d.prompt_names")
+        vocabulary.check(cls, where="detect2d.prompt_names")
     return {cls: (names.get(cls) or humanize(cls)).strip() for cls in classes}
 
 
@@ -47,13 +49,14 @@ class QuerySet:
     query_class: tuple[str, ...]
 
     @classmethod
-    def build(cls, classes: tuple[str, ...], templates: list[str], names: dict[str, str] | None = None) -> "QuerySet":
+    def build(cls, classes: tuple[str, ...], templates: list[str], names: dict[str, str] | None = None,
+              vocabulary: Vocabulary = NUSCENES) -> "QuerySet":
         if not classes:
             raise ConfigError("no classes to prompt for", where="classes", fix="list at least one class in the split")
         if not templates:
             raise ConfigError("no prompt templates", where="detect2d.prompt_templates",
                               fix="give at least one template, e.g. ['a photo of a {name}']")
-        words = display_names(classes, names)
+        words = display_names(classes, names, vocabulary)
         queries, owners = [], []
         for c in classes:
             for t in templates:
@@ -71,13 +74,14 @@ class Caption:
     spans: tuple[tuple[int, int], ...]
 
     @classmethod
-    def build(cls, classes: tuple[str, ...], template: str, names: dict[str, str] | None = None) -> "Caption":
+    def build(cls, classes: tuple[str, ...], template: str, names: dict[str, str] | None = None,
+              vocabulary: Vocabulary = NUSCENES) -> "Caption":
         """``"a car. a truck. ... a barrier."`` for template ``"a {name}"``. The caption is lower
         case (Grounding DINO's BERT tokenizer is uncased)."""
         if not classes:
             raise ConfigError("no classes to prompt for", where="classes", fix="list at least one class in the split")
         check_template(template, "detect2d.caption_template")
-        words = display_names(classes, names)
+        words = display_names(classes, names, vocabulary)
         prefix, suffix = template.lower().split(NAME_FIELD)
         text, spans = "", []
         for c in classes:
