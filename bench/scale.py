@@ -4,8 +4,8 @@ profile of teacher training, and the map stages on 2 local dask workers vs 1.
 Frames: the synthetic generator at nuScenes' sensor size (6 cameras of ``--width`` x ``--height``,
 default 1600 x 900; a 32-beam sweep of about 34k returns). Rows:
 
-* **stages**: the whole DAG, serially, one **fresh** process per stage (its peak RSS from
-  ``os.wait4``, imports included; the child's RSS after imports is printed too), s/frame of the
+* **stages**: the whole DAG, serially, one **fresh** process per stage (its peak RSS, ``VmHWM``,
+  imports included; its peak after imports is printed too), s/frame of the
   stage (``StageResult.seconds``: planning, shard I/O and the stage's work), the bytes/frame
   its shards (or artifact) take on disk;
 * **models**: one AdamW step of the teacher and the student at the stages' model size on
@@ -44,7 +44,17 @@ BENCH = Path(__file__).resolve().parent
 
 
 def _mib(kib: float) -> float:
-    return kib / 1024.0  # ru_maxrss is in KiB on Linux
+    return kib / 1024.0
+
+
+def peak_rss_kib() -> int:
+    """This process's peak RSS in KiB: ``VmHWM`` (reset by ``exec``, unlike ``ru_maxrss``, which a
+    child inherits from the parent it was forked from), ``ru_maxrss`` where there is no /proc."""
+    try:
+        with open("/proc/self/status") as status:
+            return next(int(line.split()[1]) for line in status if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def _config(data: str, run_dir: str, workers: int, shard_size: int, train_steps: int):
@@ -66,14 +76,15 @@ def child(data: str, run_dir: str, stage: str, workers: int, shard_size: int, tr
 
     from labelfactory.runtime.runner import Runner
 
-    imports_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    imports_kib = peak_rss_kib()
     runner = Runner(_config(data, run_dir, workers, shard_size, train_steps), console=Console(file=StringIO()))
     try:
         runner._executor()  # a LocalCluster starts outside the timed region
         (result,) = runner.run(only=[stage], force=[stage] if force else None)
     finally:
         runner.close()
-    print(json.dumps({"seconds": result.seconds, "computed": result.computed, "imports_kib": imports_kib}), flush=True)
+    print(json.dumps({"seconds": result.seconds, "computed": result.computed, "imports_kib": imports_kib,
+                      "peak_kib": peak_rss_kib()}), flush=True)
 
 
 def run_stage(args, data: Path, run_dir: Path, stage: str, workers: int, force: bool) -> dict:
@@ -86,20 +97,13 @@ def run_stage(args, data: Path, run_dir: Path, stage: str, workers: int, force: 
         out = StringIO()
         with redirect_stdout(out):
             child(str(data), str(run_dir), stage, workers, args.shard_size, args.train_steps, force)
-        report = json.loads(out.getvalue().strip().splitlines()[-1])
-        report["peak_kib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        return report
+        return json.loads(out.getvalue().strip().splitlines()[-1])
     cmd = [sys.executable, __file__, "--child", str(data), str(run_dir), stage, str(workers), str(args.shard_size),
            str(args.train_steps), str(int(force))]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    out = proc.stdout.read()
-    _, status, usage = os.wait4(proc.pid, 0)
-    code = os.waitstatus_to_exitcode(status)
-    if code != 0:
-        raise SystemExit(f"stage {stage} failed (exit {code})")
-    report = json.loads(out.strip().splitlines()[-1])
-    report["peak_kib"] = usage.ru_maxrss
-    return report
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    if proc.returncode != 0:
+        raise SystemExit(f"stage {stage} failed (exit {proc.returncode})")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 # ------------------------------------------------------------------------------------ pieces
