@@ -7,8 +7,6 @@ The stages under test are plugins (tests/runtime/scene_stages.py) registered thr
 
 from __future__ import annotations
 
-import subprocess
-import sys
 
 import pyarrow.compute as pc
 import pytest
@@ -120,7 +118,7 @@ def test_local_cluster_gives_the_same_scene_rows_as_serial(make_config, tmp_path
 def test_sigkill_mid_scene_stage_then_resume_matches_uninterrupted(make_config, tiny_dataset, tmp_path, monkeypatch):
     import tomli_w
 
-    from tests.distributed.faults import PLAN_ENV, Faults, sigkill_after_first_shard
+    from tests.distributed.faults import PLAN_ENV, Faults, kill_then_resume
 
     _run(make_config(run_dir=tmp_path / "ref"), until="scene_order")
     reference = read_stage(tmp_path / "ref" / "scene_order")
@@ -130,14 +128,8 @@ def test_sigkill_mid_scene_stage_then_resume_matches_uninterrupted(make_config, 
     faults = Faults(tmp_path / "plan.json", tmp_path / "faults")
     faults.plan("scene_order", "slow", seconds=0.3)
     monkeypatch.setenv(PLAN_ENV, str(faults.plan_path))
-    code = "from tests.distributed import faults; faults.install(); from labelfactory.cli import main; main()"
-    cmd = [sys.executable, "-c", code, "run", "--config", str(cfg), "--until", "scene_order"]
     stage_dir = tmp_path / "killed" / "scene_order"
-    done = sigkill_after_first_shard(cmd, stage_dir)
-    assert 0 < done < 3, f"killed with {done} scene shard(s) done"
-    faults.clear()
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert f"scene_order: 3 shard(s), {done} reused, {3 - done} computed" in out.stderr
+    done, stderr = kill_then_resume(["run", "--config", str(cfg), "--until", "scene_order"], stage_dir, faults, 3)
+    assert f"scene_order: 3 shard(s), {done} reused, {3 - done} computed" in stderr
     assert tables_equal(read_stage(stage_dir), reference)
     assert not [p for p in stage_dir.rglob(".*")], "no temp files may survive"

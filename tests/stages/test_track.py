@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import logging
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pyarrow as pa
@@ -24,7 +22,7 @@ from labelfactory.store.manifest import read_records
 from labelfactory.store.run import scene_shard_name
 from labelfactory.store.shards import read_stage
 from stages import track
-from tests.distributed.pipeline import cli, overrides, set_args
+from tests.distributed.pipeline import overrides, set_args
 from tests.stages.helpers import camera
 from tests.tables import tables_equal
 
@@ -153,7 +151,7 @@ def test_local_cluster_gives_the_serial_rows(fused, tiny_dataset, tmp_path):
 
 @pytest.mark.slow
 def test_sigkill_mid_track_then_resume_matches_uninterrupted(fused, tiny_dataset, tmp_path, monkeypatch):
-    from tests.distributed.faults import PLAN_ENV, Faults, sigkill_after_first_shard
+    from tests.distributed.faults import PLAN_ENV, Faults, kill_then_resume
 
     reference = _copy(fused, tmp_path / "ref")
     _run_track(reference, tiny_dataset)
@@ -161,14 +159,8 @@ def test_sigkill_mid_track_then_resume_matches_uninterrupted(fused, tiny_dataset
     faults = Faults(tmp_path / "plan.json", tmp_path / "faults")
     faults.plan("track", "slow", seconds=1.0)
     monkeypatch.setenv(PLAN_ENV, str(faults.plan_path))
-    code = "from tests.distributed import faults; faults.install(); from labelfactory.cli import main; main()"
-    cmd = [sys.executable, "-c", code, "run", "--until", "track", *set_args(killed, tiny_dataset)]
     stage_dir = killed / "track"
-    done = sigkill_after_first_shard(cmd, stage_dir)
-    assert 0 < done < 3, f"killed with {done} scene shard(s) done"
-    faults.clear()
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert f"track: 3 shard(s), {done} reused, {3 - done} computed" in out.stderr
+    done, stderr = kill_then_resume(["run", "--until", "track", *set_args(killed, tiny_dataset)], stage_dir, faults, 3)
+    assert f"track: 3 shard(s), {done} reused, {3 - done} computed" in stderr
     assert tables_equal(read_stage(stage_dir), read_stage(reference / "track"))
     assert not [p for p in stage_dir.rglob(".*")], "no temp files may survive"
