@@ -1,7 +1,8 @@
 """fuse: Triple-Source Label Refinement — the final label pool.
 
-Per frame: the unseen-class proposals of three sources — raw GBS boxes (``gbs``), teacher-refined
-GBS boxes (``local``) and the teacher's own global detections (``global``) — are put on one score
+Per frame: the unseen-class proposals of up to three sources — raw GBS boxes (``gbs``),
+teacher-refined GBS boxes (``local``) and the teacher's own global detections (``global``; by
+default ``local`` and ``global``, see :class:`FuseConfig`) — are put on one score
 scale, reduced by class-agnostic NMS (IoU 0.5 by default, BEV or 3D), stripped of boxes that
 overlap seen-class GT (those regions are labelled already), and written together with the seen
 GT as the label pool.
@@ -32,9 +33,11 @@ SOURCES = ("gbs", "local", "global")
 
 
 class FuseConfig(Section):
-    """Knobs of the fusion. ``sources``: which proposal sets enter the pool."""
+    """Knobs of the fusion. ``sources``: which proposal sets enter the pool; by default the
+    rectified ones only (a GBS box next to its rectified version survives NMS as a duplicate when
+    the rectification moved it: measured in README, "The label pool")."""
 
-    sources: list[str] = list(SOURCES)
+    sources: list[str] = ["local", "global"]
     nms_iou: float = Field(default=0.5, gt=0.0, le=1.0)
     nms_mode: str = Field(default="bev", pattern="^(bev|3d)$")
     source_weights: dict[str, float] = {"gbs": 0.85, "local": 1.0, "global": 0.95}

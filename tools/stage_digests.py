@@ -48,7 +48,9 @@ DATASET = {"frames": 8, "scenes": 2, "seed": 5, "width": 160, "height": 90}
 
 
 def fixed_config(dataset_root: Path, run_dir: Path):
-    """The validated config of the fixed run (tiny models, a few training steps, low score floors)."""
+    """The validated config of the fixed run (tiny models, a few training steps, low score floors).
+    Config values are pinned here rather than taken from defaults where a default may move: a
+    changed default changes the config hash, which recomputes by itself; the guard is about code."""
     from labelfactory.config import config_from_dict, config_to_dict, load_config
     from labelfactory.models import StudentConfig, TeacherConfig
 
@@ -59,6 +61,7 @@ def fixed_config(dataset_root: Path, run_dir: Path):
         "teacher.epochs=0", f"teacher.train={train}", "student.epochs=0", f"student.train={train}",
         "teacher_heatmaps.k=16", "holdout.val_fraction=0.5", "holdout.seed=0",
         "refine.global_top_k=8", "refine.global_min_score=0.0", "fuse.min_score=0.0", "student.pseudo_min_score=0.0",
+        'fuse.sources=["gbs", "local", "global"]',  # every source: the pinned run exercises each path
     ]))
     data["teacher"]["model"] = TeacherConfig.tiny(lidar=True).model_dump(mode="json") | {"score_threshold": 0.0}
     data["student"]["model"] = StudentConfig.tiny().model_dump(mode="json")

@@ -31,8 +31,14 @@ def _refine(*rows: tuple[str, str, str, list[float], float]) -> pa.Table:
         for lid, src, cls, box, score in rows], schema=LABELS)
 
 
+ALL_SOURCES = 'fuse.sources=["gbs", "local", "global"]'
+
+
 def _fuse(gbs: pa.Table, refine: pa.Table, *overrides: str, gt=((), ())) -> list[dict]:
+    """The fused rows of one frame; every source enters unless ``overrides`` set ``fuse.sources``."""
     fr = frame(list(gt[0]), list(gt[1]))
+    if not any(o.startswith("fuse.sources=") for o in overrides):
+        overrides = (ALL_SOURCES, *overrides)
     rows = STAGE.run_frame(context(fr, "fuse", {"gbs": gbs, "refine": refine}, *overrides)).to_pylist()
     return sorted(rows, key=lambda r: r["label_id"])
 
@@ -65,6 +71,17 @@ def test_sources_select_which_proposal_sets_enter_the_pool():
     assert _pseudo(_fuse(gbs, refine)) == [("pool:global:f0:0", "global"), ("pool:p0", "gbs")]
     assert _pseudo(_fuse(gbs, refine, 'fuse.sources=["local", "global"]')) == [("pool:global:f0:0", "global")]
     assert _pseudo(_fuse(gbs, refine, 'fuse.sources=["gbs"]')) == [("pool:p0", "gbs")]
+
+
+def test_the_default_sources_are_the_rectified_ones():
+    from stages.fuse import FuseConfig
+
+    assert FuseConfig().sources == ["local", "global"]
+    gbs = _gbs(("p0", "truck", TRUCK, 0.9))
+    refine = _refine(("local:f0:p0", "local", "truck", TRUCK, 0.8))
+    fr = frame([], [])
+    rows = STAGE.run_frame(context(fr, "fuse", {"gbs": gbs, "refine": refine})).to_pylist()
+    assert _pseudo(rows) == [("pool:local:f0:p0", "local")]
 
 
 def test_min_score_applies_to_the_weighted_score():
