@@ -76,8 +76,8 @@ def child(data: str, run_dir: str, stage: str, workers: int, shard_size: int, tr
 
     from labelfactory.runtime.runner import Runner
 
-    imports_kib = peak_rss_kib()
     runner = Runner(_config(data, run_dir, workers, shard_size, train_steps), console=Console(file=StringIO()))
+    imports_kib = peak_rss_kib()  # every stage module (torch included) imported
     try:
         runner._executor()  # a LocalCluster starts outside the timed region
         (result,) = runner.run(only=[stage], force=[stage] if force else None)
@@ -257,7 +257,8 @@ def main() -> None:
     for name, r in serial.items():
         kind = stages[name].kind
         cells = [name, kind, f"{r['seconds'] / n:.3f}" if kind != "fit" else f"{r['seconds']:.1f} s (one task)",
-                 f"{_mib(r['peak_kib']):.0f} ({_mib(r['imports_kib']):.0f})", f"{r['bytes'] / n:,.0f}"]
+                 f"{_mib(r['peak_kib']):.0f} ({_mib(r['imports_kib']):.0f})",
+                 f"{r['bytes']:,} (artifact)" if kind == "fit" else f"{r['bytes'] / n:,.0f}"]
         if parallel:
             p = parallel.get(name)
             cells += ["", ""] if p is None else [f"{p['seconds'] / n:.3f}", f"{r['seconds'] / p['seconds']:.2f}x"]
