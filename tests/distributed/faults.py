@@ -213,20 +213,19 @@ FAULTY_CLI = "from tests.distributed import faults; faults.install(); from label
 def kill_then_resume(cli_args: list[str], stage_dir: Path, faults: "Faults", shards: int,
                      timeout: float = 120.0) -> tuple[int, str]:
     """Run the CLI with ``cli_args`` under the planned faults, SIGKILL it as soon as ``stage_dir``
-    records a shard (asserting it had done some but not all ``shards``), clear the faults and run
+    has a finished shard (asserting it had done some but not all ``shards``), clear the faults and run
     it again to the end (asserting success). Returns (shards done before the kill, the resumed
     run's stderr)."""
     import signal
     import subprocess
     import sys
 
-    from labelfactory.store.manifest import read_records
     from tests.distributed.pipeline import finished_shards
 
     cmd = [sys.executable, "-c", FAULTY_CLI, *cli_args]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and proc.poll() is None and len(read_records(stage_dir)) < 1:
+    while time.monotonic() < deadline and proc.poll() is None and finished_shards(stage_dir) < 1:
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)

@@ -40,10 +40,16 @@ def test_cluster_run_equals_serial_run_row_for_row(cluster, full_reference, fram
     assert "Traceback" not in out.stderr
 
     shards = -(-len(frame_ids) // SHARD_SIZE)
+    scenes = len(set(full_reference["ingest"].column("scene_id").to_pylist()))
+
+    def tasks_of(stage: str) -> int:
+        """Shards of a sharded stage: one per frame group, one per scene for scene stages, one artifact."""
+        return {"fit": 1, "scene": scenes}.get(STAGES[stage].kind, shards)
+
     assert_same_rows(run_dir, full_reference, MAP_STAGES)
     for stage in MAP_STAGES:
         assert_no_duplicates(run_dir, stage, frame_ids)
-        assert len(read_records(run_dir / stage)) == shards
+        assert len(read_records(run_dir / stage)) == tasks_of(stage), stage
     for stage in FIT_STAGES:
         assert (run_dir / stage / "artifact").is_dir()
     assert not temp_leftovers(run_dir)
@@ -78,7 +84,7 @@ def test_cluster_run_equals_serial_run_row_for_row(cluster, full_reference, fram
     assert again.returncode == 0, again.stderr
     assert f"{victim}: {shards} shard(s), {shards - 1} reused, 1 computed" in again.stderr
     for name in waiting:
-        total = 1 if STAGES[name].kind == "fit" else shards
+        total = tasks_of(name)
         assert f"{name}: {total} shard(s), {total} reused, 0 computed" in again.stderr, name
     assert_same_rows(run_dir, full_reference, MAP_STAGES)
 
