@@ -20,8 +20,8 @@ from labelfactory.schemas.codecs import labels_table
 
 
 class PredictConfig(TorchSection):
-    """``score_threshold``: the decoding threshold; ``device`` / ``precision``: where the student
-    runs (:mod:`labelfactory.models.device`)."""
+    """``score_threshold``: the decoding threshold. The student runs on ``device``
+    (:mod:`labelfactory.models.device`)."""
 
     score_threshold: float = Field(default=0.05, ge=0.0, le=1.0)
 

@@ -41,8 +41,8 @@ from labelfactory.schemas.codecs import labels_table, read_boxes
 
 
 class RefineConfig(TorchSection):
-    """How the teacher's boxes become rows (module doc); ``device`` / ``precision``: where and at
-    which precision the teacher runs (:mod:`labelfactory.models.device`)."""
+    """How the teacher's boxes become rows (module doc); the teacher runs on ``device``
+    (:mod:`labelfactory.models.device`)."""
 
     local_class: Literal["gbs", "teacher"] = "gbs"
     local_score: Literal["gbs", "teacher", "geometric"] = "gbs"

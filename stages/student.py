@@ -47,7 +47,7 @@ class StudentTrainConfig(TrainConfig):
 
 
 class StudentStageConfig(TorchSection):
-    """The student's training: ``device`` / ``precision`` as :mod:`labelfactory.models.device` says."""
+    """The student's training (on ``device``, :mod:`labelfactory.models.device`)."""
 
     model: StudentConfig = StudentConfig()
     train: StudentTrainConfig = StudentTrainConfig()

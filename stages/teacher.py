@@ -88,9 +88,8 @@ class TeacherStageConfig(TorchSection):
     proposals at or above it join the global targets (0.2: on a separate development dataset,
     synthetic seed 5, unseen proposals under 0.2 were 1-19 % correct at 2 m, above it 52-73 %).
     ``max_seen_overlap``: pseudo labels with a larger BEV IoU with seen GT are dropped.
-    ``min_gt_points``: seen GT needs this many LiDAR points to be a global target. ``device`` /
-    ``precision``: where training (and the probes' calibration) runs, and its autocast
-    (:mod:`labelfactory.models.device`)."""
+    ``min_gt_points``: seen GT needs this many LiDAR points to be a global target. Training and the
+    probes' calibration run on ``device`` (:mod:`labelfactory.models.device`)."""
 
     model: TeacherConfig = TeacherConfig()
     train: TeacherTrainConfig = TeacherTrainConfig()

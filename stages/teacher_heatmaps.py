@@ -23,8 +23,8 @@ from labelfactory.schemas import HEATMAP_PROPOSALS
 
 
 class TeacherHeatmapsConfig(TorchSection):
-    """``k``: proposals per frame (HPD's K); ``min_score``: drop peaks at or below this confidence;
-    ``device`` / ``precision``: where the teacher runs (:mod:`labelfactory.models.device`)."""
+    """``k``: proposals per frame (HPD's K); ``min_score``: drop peaks at or below this confidence.
+    The teacher runs on ``device`` (:mod:`labelfactory.models.device`)."""
 
     k: int = Field(default=100, ge=1)
     min_score: float = Field(default=0.0, ge=0.0, le=1.0)
