@@ -25,8 +25,6 @@ import argparse
 import json
 import math
 import os
-import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -56,13 +54,11 @@ def stage_of(method: str) -> str:
 
 
 def link_shared(source: Path, target: Path) -> None:
-    """Hard-link the shared upstream stage directories of ``source`` into ``target``."""
-    target.mkdir(parents=True, exist_ok=True)
+    """Share the upstream stage directories of the run ``source`` with the run ``target`` (hard links)."""
+    from labelfactory.store.run import RunStore
+
     for stage in SHARED:
-        dst = target / stage
-        if dst.exists():
-            shutil.rmtree(dst)
-        subprocess.run(["cp", "-al", str(source / stage), str(dst)], check=True)
+        RunStore(target).share_stage(RunStore(source), stage)
 
 
 def run_method(args: argparse.Namespace, method: str, first: Path | None) -> tuple[Path, float]:
