@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from labelfactory.data.synthetic.cli_args import add_smoke_arg
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -74,7 +75,7 @@ def main() -> None:
     parser.add_argument("--preds", type=int, default=200)
     parser.add_argument("--gt", type=int, default=40)
     parser.add_argument("--loop-frames", type=int, default=60)
-    parser.add_argument("--smoke", action="store_true", help="tiny sizes: the script runs end to end (CI), no timing worth reading")
+    add_smoke_arg(parser)
     args = parser.parse_args()
     if args.smoke:
         args.frames, args.preds, args.gt, args.loop_frames = 20, 20, 5, 4

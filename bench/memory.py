@@ -22,6 +22,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from labelfactory.data.synthetic.cli_args import add_smoke_arg
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 TOLERANCE = 0.20
@@ -101,7 +102,7 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=200)
     ap.add_argument("--height", type=int, default=112)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes: the script runs end to end (CI), no timing worth reading")
+    add_smoke_arg(ap)
     args = ap.parse_args()
     if args.smoke:
         args.frames, args.until, args.train_steps, args.shard_size = [2, 4], args.until or "gbs", 1, 2

@@ -34,6 +34,7 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
+from labelfactory.data.synthetic.cli_args import add_synthetic_args
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -251,11 +252,7 @@ def print_table(rows: list[Row], args, stages: list[str]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=24)
-    ap.add_argument("--scenes", type=int, default=3)
-    ap.add_argument("--width", type=int, default=400)
-    ap.add_argument("--height", type=int, default=225)
-    ap.add_argument("--seed", type=int, default=0)
+    add_synthetic_args(ap, frames=24, scenes=3, width=400, height=225)
     ap.add_argument("--shard-size", type=int, default=4)
     ap.add_argument("--workers", type=int, nargs="*", default=[1, 2], help="end-to-end runs (1 = serial); none: skip")
     ap.add_argument("--train-steps", type=int, default=0, help="cap fit stages' train.steps (0: stage defaults)")

@@ -38,6 +38,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from labelfactory.data.synthetic.cli_args import add_synthetic_args
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 BENCH = Path(__file__).resolve().parent
@@ -199,11 +200,7 @@ def main() -> None:
         child(data, run_dir, stage, int(workers), int(shard), int(steps), bool(int(force)))
         return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=12)
-    ap.add_argument("--scenes", type=int, default=2)
-    ap.add_argument("--width", type=int, default=1600)
-    ap.add_argument("--height", type=int, default=900)
-    ap.add_argument("--seed", type=int, default=0)
+    add_synthetic_args(ap, frames=12, scenes=2, width=1600, height=900)
     ap.add_argument("--shard-size", type=int, default=3)
     ap.add_argument("--train-steps", type=int, default=0, help="cap fit stages' train.steps (0: stage defaults)")
     ap.add_argument("--workers", type=int, default=2, help="local dask workers of the map-stage comparison (0: skip)")

@@ -22,6 +22,7 @@ from labelfactory.data.synthetic.generator import annotations_of, camera_frame, 
 from labelfactory.data.synthetic.render import CameraRenderer
 from labelfactory.data.synthetic.scene import simulate
 from labelfactory.data.synthetic.writer import NuScenesWriter
+from labelfactory.data.synthetic.cli_args import add_smoke_arg, add_synthetic_args
 
 
 def run(frames: int, scenes: int, width: int, height: int, seed: int, out: Path) -> dict:
@@ -60,12 +61,8 @@ def run(frames: int, scenes: int, width: int, height: int, seed: int, out: Path)
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=40)
-    ap.add_argument("--scenes", type=int, default=4)
-    ap.add_argument("--width", type=int, default=800)
-    ap.add_argument("--height", type=int, default=450)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes: the script runs end to end (CI), no timing worth reading")
+    add_synthetic_args(ap, frames=40, scenes=4, width=800, height=450)
+    add_smoke_arg(ap)
     args = ap.parse_args()
     if args.smoke:
         args.frames, args.scenes, args.width, args.height = 2, 1, 160, 90

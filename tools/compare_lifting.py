@@ -28,6 +28,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from labelfactory.data.synthetic.cli_args import add_synthetic_args
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -118,11 +119,7 @@ def table(rows: list[dict]) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=200)
-    parser.add_argument("--scenes", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=3)
-    parser.add_argument("--width", type=int, default=400)
-    parser.add_argument("--height", type=int, default=225)
+    add_synthetic_args(parser, frames=200, scenes=10, width=400, height=225, seed=3)
     parser.add_argument("--split", default="novel4")
     parser.add_argument("--shard-size", type=int, default=20)
     parser.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of fnp,default,discovery")
