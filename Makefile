@@ -16,14 +16,14 @@ STAGES  := $(filter-out __init__,$(basename $(notdir $(wildcard stages/[a-z]*.py
 
 .PHONY: help setup demo test bench clean status viz report eval pool ablation lifting real-lifting $(STAGES)
 
-help:  ## list targets
+help:  ## [instant] list targets with their rough cost on 2 cores
 	@grep -E '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-16s %s\n", $$1, $$2}'
 	@echo "stage targets (labelfactory run --until STAGE, on CONFIG into RUN):"
 	@if test -x $(PY); then $(PY) -c 'from labelfactory.stages import all_stages; \
 	  [print(f"  {n:<16} {s.description}") for n, s in all_stages().items()]'; \
 	else echo "  $(STAGES)  (descriptions after make setup)"; fi
 
-setup: $(STAMP)  ## create .venv, install system libs open3d needs, pip install -e .[test]
+setup: $(STAMP)  ## [minutes, once] create .venv, install system libs open3d needs, pip install -e .[test]
 
 $(STAMP): pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
@@ -36,18 +36,19 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	touch $@
 
-test: $(STAMP)  ## run the test suite
+test: $(STAMP)  ## [~3 min] run the test suite
 	$(PY) -m pytest -q
 
-demo: $(STAMP)  ## synthetic dataset -> every stage -> reports and an eval table (see README)
+demo: $(STAMP)  ## [~2-3 min] synthetic dataset -> every stage -> reports; ends with the held-out table
 	$(call LFRUN,run)
 	$(call LFRUN,report proposals --stage gbs)
 	$(call LFRUN,report proposals --stage fuse)
 	$(call LFRUN,viz --stage fuse --frames 2)
 	$(call LFRUN,eval --stage predict)
+	$(call LFRUN,report heldout)
 	@echo "demo done: see $(RUN)/reports/ and $(RUN)/viz/"
 
-status: $(STAMP)  ## per-stage shard status of RUN
+status: $(STAMP)  ## [seconds] per-stage shard status of RUN
 	$(call LFRUN,status)
 
 # ---- one target per registered stage: `make <stage>` = `labelfactory run --until <stage>` ------
@@ -57,50 +58,50 @@ status: $(STAMP)  ## per-stage shard status of RUN
 $(STAGES): $(STAMP)
 	$(call LFRUN,run --until $@)
 
-report: gbs  ## proposal-quality report of RUN's gbs stage
+report: gbs  ## [seconds after gbs] proposal-quality report of RUN's gbs stage
 	$(call LFRUN,report proposals --stage gbs)
 
-eval: predict  ## nuScenes mAP/NDS, AP seen/unseen of the student
+eval: predict  ## [seconds after predict] nuScenes mAP/NDS, AP seen/unseen of the student
 	$(call LFRUN,eval --stage predict)
 
-viz: $(STAMP)  ## BEV + camera PNGs of the first frames of RUN
+viz: $(STAMP)  ## [seconds] BEV + camera PNGs of the first frames of RUN
 	$(call LFRUN,viz --stage fuse --frames 4)
 
 pool: CONFIG = configs/novel4.toml
 pool: RUN = runs/novel4
-pool: $(STAMP)  ## label-pool measurement: GBS vs local vs global vs fused (synthetic novel4, ~300 frames)
+pool: $(STAMP)  ## [~15 min] label-pool measurement: GBS vs local vs global vs fused (synthetic novel4, ~300 frames)
 	$(call LFRUN,run --until fuse)
 	$(call LFRUN,report pool)
 
 ablation: CONFIG = configs/novel4.toml
 ablation: RUN = runs/novel4
-ablation: $(STAMP)  ## the open-world ablation (a)-(d) on synthetic novel4
+ablation: $(STAMP)  ## [~12 min after pool] the open-world ablation (a)-(d) on synthetic novel4
 	$(call LFRUN,experiment ablation)
 
-lifting: $(STAMP)  ## fnp vs default vs discovery on 200 synthetic novel4 frames
+lifting: $(STAMP)  ## [minutes] fnp vs default vs discovery on 200 synthetic novel4 frames
 	$(PY) tools/compare_lifting.py --frames 200 --out runs/lifting
 
-real-lifting: $(STAMP)  ## lifting yardsticks on the real nuScenes / KITTI frames
+real-lifting: $(STAMP)  ## [~1 min] lifting yardsticks on the real nuScenes / KITTI frames
 	$(PY) tools/measure_real_lifting.py
 
 # ---- example configs on the real frames in tests/fixtures (docs/real-data.md) -------------------
 .PHONY: example-kitti example-nuscenes
-example-kitti: $(STAMP)  ## ~1 min: KITTI example (2 real frames, COCO detections) through fuse into runs/example-kitti
+example-kitti: $(STAMP)  ## [~1 min] KITTI example (2 real frames, COCO detections) through fuse into runs/example-kitti
 	$(LF) run --until fuse --config configs/examples/kitti.toml $(ARGS)
 
-example-nuscenes: $(STAMP)  ## ~1 min: nuScenes-info example (1 real keyframe, SAM3 detections) through fuse
+example-nuscenes: $(STAMP)  ## [~1 min] nuScenes-info example (1 real keyframe, SAM3 detections) through fuse
 	$(LF) run --until fuse --config configs/examples/nuscenes.toml $(ARGS)
 
-bench: $(STAMP)  ## benchmark tables (bench/*.py)
+bench: $(STAMP)  ## [minutes] benchmark tables (bench/*.py)
 	for b in bench/*.py; do echo "== $$b"; OMP_NUM_THREADS=1 $(PY) $$b || exit 1; done
 
 .PHONY: bench-scale
-bench-scale: $(STAMP)  ## ~30 min on 2 cores: every stage at nuScenes size (bench/scale.py; ARGS="--frames 8")
+bench-scale: $(STAMP)  ## [~30 min] every stage at nuScenes size (bench/scale.py; ARGS="--frames 8")
 	OMP_NUM_THREADS=1 $(PY) bench/scale.py $(ARGS)
 
-clean:  ## remove RUN
+clean:  ## [instant] remove RUN
 	rm -rf $(RUN)
 
 .PHONY: export
-export: $(STAMP)  ## seconds: STAGE (fuse) of RUN as FORMAT (kitti, nuscenes-submission, nuscenes-annotations, mmdet3d, openpcdet) into RUN/export/FORMAT
+export: $(STAMP)  ## [seconds] STAGE (fuse) of RUN as FORMAT (kitti, nuscenes-submission, nuscenes-annotations, mmdet3d, openpcdet) into RUN/export/FORMAT
 	$(call LFRUN,export --stage $(or $(STAGE),fuse) --format $(or $(FORMAT),kitti))
