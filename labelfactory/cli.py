@@ -312,7 +312,7 @@ def report_pool(
     out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/pool)")] = None,
 ):
     """Unseen-class pool quality on held-out scenes: GBS only, local only, global only, fused."""
-    from labelfactory.experiments.pool import pool_report
+    from labelfactory.report.pool import pool_report
 
     cfg = _load(config, set_)
     markdown, _ = pool_report(cfg, out)

@@ -29,7 +29,7 @@ from labelfactory.config import apply_overrides, config_from_dict, config_to_dic
 from labelfactory.eval.nuscenes import DetectionMetrics
 from labelfactory.eval.run import eval_tables
 from labelfactory.eval.tables import comparison_table
-from labelfactory.experiments.pool import held_out_frames
+from labelfactory.report.pool import held_out_frames
 from labelfactory.runtime.runner import Runner
 from labelfactory.store.run import RunStore
 

@@ -36,7 +36,7 @@ def _fmt(x) -> str:
 def heldout_table(config, out_dir: Path | None = None) -> str:
     """The Markdown table (plus its header lines); also written to ``RUN/reports/heldout.md``."""
     from labelfactory.eval.run import eval_tables
-    from labelfactory.experiments.pool import held_out_frames
+    from labelfactory.report.pool import held_out_frames
     from labelfactory.report import proposal_report
 
     store = RunStore(config.run.dir)

@@ -9,8 +9,8 @@ import numpy as np
 import pyarrow.compute as pc
 
 from labelfactory.eval.run import eval_stage
-from labelfactory.experiments import VARIANTS, pool_report, run_ablation, val_frames
-from labelfactory.experiments.pool import rectify_all_classes
+from labelfactory.experiments import VARIANTS, run_ablation
+from labelfactory.report.pool import pool_report, rectify_all_classes, val_frames
 from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.stages import all_stages
 from labelfactory.store.shards import read_stage

@@ -7,7 +7,7 @@ import pyarrow as pa
 import pytest
 
 from labelfactory.eval.nuscenes import box_errors
-from labelfactory.experiments.pool import heading_flips, paired_refinement
+from labelfactory.report.pool import heading_flips, paired_refinement
 from labelfactory.geometry.boxes import BOX_COLUMNS
 
 
