@@ -98,6 +98,6 @@ def external_inputs(cfg: Detect2DConfig) -> list[str]:
 
 STAGE = Stage(name="detect2d", version="1", kind="map", config_type=Detect2DConfig, inputs=("ingest",),
               schema=DETECTIONS_2D, run_frame=run_frame, setup=setup, uses=("classes", "dataset"),
-              resources_for=lambda cfg: backends()[cfg.backend].resources(cfg),  # hf off the CPU: a GPU worker
               shard_metadata=detector_metadata, external_inputs=external_inputs,
+              resources_for=lambda cfg: backends()[cfg.backend].resources(cfg),  # hf off the CPU: a GPU worker
               description="open-vocabulary 2D detections per camera image (hf, file, simulated or dataset boxes)")

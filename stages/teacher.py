@@ -44,9 +44,9 @@ from labelfactory.models import (
     InputSpec, LocalQueries, TeacherConfig, TrainConfig, collate, make_local_queries, make_sample,
 )
 from labelfactory.models.checkpoint import save_artifact
+from labelfactory.models.device import TorchSection, gpu_resources
 from labelfactory.models.history import history_summary
 from labelfactory.models.teacher_decode import out_of_fold
-from labelfactory.models.device import TorchSection, gpu_resources
 from labelfactory.models.train import fit_items
 from labelfactory.models.transfer import OutOfFold, TransferCalibration, calibrate
 from labelfactory.runtime.stage import FitContext, Stage
