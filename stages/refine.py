@@ -93,8 +93,8 @@ def teacher_pass(teacher, spec, frame, proposals: Boxes):
     return predict(teacher, collate([make_sample(frame, spec, local=queries)]))[0]
 
 
-def run_frame(ctx: FrameContext) -> pa.Table:
-    cfg: RefineConfig = ctx.cfg
+def run_frame(ctx: FrameContext[RefineConfig]) -> pa.Table:
+    cfg = ctx.cfg
     teacher, spec, unseen = ctx.state
     proposals = read_boxes(ctx.inputs["gbs"], source="gbs")
     with autocast(model_device(teacher), cfg.precision):

@@ -69,8 +69,8 @@ class StudentItem:
     teacher: HeatmapProposals | None
 
 
-def training_items(ctx: FitContext, cfg: StudentStageConfig, hpd: bool) -> list[StudentItem]:
-    split = ctx.config.classes.split_obj()
+def training_items(ctx: FitContext[StudentStageConfig], cfg: StudentStageConfig, hpd: bool) -> list[StudentItem]:
+    split = ctx.split
     frames = [f for f in ctx.frames() if is_train_frame(f, ctx.config.holdout)]
     ids = {f.frame_id for f in frames}
     source = {"gbs": "gbs", "pool": "fuse"}.get(cfg.labels)
@@ -97,9 +97,9 @@ def training_items(ctx: FitContext, cfg: StudentStageConfig, hpd: bool) -> list[
     return items
 
 
-def fit(ctx: FitContext) -> None:
-    cfg: StudentStageConfig = ctx.cfg
-    split = ctx.config.classes.split_obj()
+def fit(ctx: FitContext[StudentStageConfig]) -> None:
+    cfg = ctx.cfg
+    split = ctx.split
     mcfg = cfg.model.with_unseen(split.unseen, split.vocabulary)
     spec = InputSpec.for_student(mcfg)
     items = training_items(ctx, cfg, mcfg.hpd.enabled)

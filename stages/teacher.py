@@ -154,8 +154,8 @@ def local_queries(frame: Frame, proposals: Boxes, matches, gt, jitter: LocalJitt
     return make_local_queries(boxes, classes, targets, names, where=f"frame {frame.frame_id}", vocabulary=vocabulary)
 
 
-def training_items(ctx: FitContext, cfg: TeacherStageConfig) -> list[TeacherItem]:
-    split = ctx.config.classes.split_obj()
+def training_items(ctx: FitContext[TeacherStageConfig], cfg: TeacherStageConfig) -> list[TeacherItem]:
+    split = ctx.split
     frames = [f for f in ctx.frames() if is_train_frame(f, ctx.config.holdout)]
     ids = {f.frame_id for f in frames}
     gbs = tables_by_frame(ctx.read("gbs"), ids)
@@ -178,9 +178,9 @@ def training_items(ctx: FitContext, cfg: TeacherStageConfig) -> list[TeacherItem
     return items
 
 
-def fit(ctx: FitContext) -> None:
-    cfg: TeacherStageConfig = ctx.cfg
-    split = ctx.config.classes.split_obj()
+def fit(ctx: FitContext[TeacherStageConfig]) -> None:
+    cfg = ctx.cfg
+    split = ctx.split
     mcfg = cfg.model.with_unseen(split.unseen, split.vocabulary)
     spec = InputSpec.for_teacher(mcfg)
     items = training_items(ctx, cfg)
