@@ -185,6 +185,13 @@ class NuScenesAdapter:
         return list(self._frames)
 
     def fingerprint(self, frame_id: str) -> str:
+        try:
+            return self._fingerprint(frame_id)
+        except KeyError as exc:
+            raise DataError(f"a table record misses field {exc} (sample {frame_id})", where=self.table_dir,
+                            fix="the tables do not follow the nuScenes v1.0 schema; re-export them") from None
+
+    def _fingerprint(self, frame_id: str) -> str:
         sample = self._sample(frame_id)
         sds = [self._keyframes.get(frame_id, {}).get(c) for c in (LIDAR_CHANNEL, *self.cameras)]
         sds = [sd for sd in sds if sd is not None]

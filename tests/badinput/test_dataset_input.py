@@ -141,6 +141,19 @@ def _garbled_table(d: Dataset) -> Expect:
     return Expect([], ["ego_pose.json"], "unreadable")
 
 
+def _missing_field(table: str, key: str, keyframe: bool = True):
+    """Delete ``key`` from the first record of ``table`` that has it (a keyframe record for
+    sample_data): the tables then no longer follow the nuScenes schema."""
+    def damage(d: Dataset) -> Expect:
+        records = d.records(table)
+        rec = next(r for r in records if key in r and (r.get("is_key_frame", True) or not keyframe))
+        del rec[key]
+        d.write_records(table, records)
+        return Expect([], [f"'{key}'"], "misses field")
+
+    return damage
+
+
 def _both(reason: str) -> dict[str, str]:
     return {"fail": reason, "skip": reason}
 
@@ -176,6 +189,9 @@ CASES = [
     Case("no-frames", _no_frames),
     Case("missing-table", _missing_table),
     Case("garbled-table", _garbled_table),
+    Case("annotation-without-prev", _missing_field("sample_annotation", "prev")),
+    Case("sample-data-without-filename", _missing_field("sample_data", "filename")),
+    Case("sample-data-without-ego-pose", _missing_field("sample_data", "ego_pose_token")),
 ]
 
 
