@@ -306,11 +306,15 @@ class RunStore:
     def artifact_dir(self, stage: str) -> Path:
         return self.stage_dir(stage) / ARTIFACT
 
-    def work_dir(self, stage: str, key: ShardKey) -> Path:
-        """A fit stage's resume folder for one cache key (survives crashes)."""
+    @staticmethod
+    def _work_name(key: ShardKey) -> str:
         from labelfactory.config import canonical_hash
 
-        path = self.stage_dir(stage) / "_work" / canonical_hash(key.__dict__)[:16]
+        return canonical_hash(key.__dict__)[:16]
+
+    def work_dir(self, stage: str, key: ShardKey) -> Path:
+        """A fit stage's resume folder for one cache key (survives crashes; created here)."""
+        path = self.stage_dir(stage) / "_work" / self._work_name(key)
         path.mkdir(parents=True, exist_ok=True)
         return path
 
@@ -471,7 +475,7 @@ class RunStore:
         work = self.stage_dir(stage) / "_work"
         if not work.is_dir():
             return
-        current = self.work_dir(stage, key).name
+        current = self._work_name(key)
         for p in work.iterdir():
             if p.is_dir() and p.name != current and re.fullmatch(r"[0-9a-f]{16}", p.name):
                 shutil.rmtree(p)
