@@ -76,8 +76,8 @@ def setup(cfg: Detect2DConfig, config: Any, artifacts: dict[str, Path]) -> Detec
 
 
 def run_frame(ctx: FrameContext[Detect2DConfig]) -> pa.Table:
-    cfg = ctx.cfg
-    detector: Detector2D = ctx.state if ctx.state is not None else setup(cfg, ctx.config, ctx.artifacts)
+    cfg = ctx.section
+    detector: Detector2D = ctx.state if ctx.state is not None else setup(cfg, ctx.run_config, ctx.artifacts)
     dets = detector.detect(ctx.frame)
     dets = finalize(dets, ctx.frame, min_score=cfg.min_score, nms_iou=cfg.nms_iou if detector.apply_nms else None)
     return dets.to_table(ctx.frame_id, detector.name, detector.version)

@@ -65,7 +65,7 @@ def _candidates(ctx: FrameContext, unseen: set[str], sources: list[str]) -> Boxe
 
 
 def fuse_frame(ctx: FrameContext[FuseConfig]) -> pa.Table:
-    cfg, split = ctx.cfg, ctx.split
+    cfg, split = ctx.section, ctx.split
     frame = ctx.frame
     cand = _candidates(ctx, set(split.unseen), cfg.sources)
     weights = np.array([cfg.source_weights.get(s, 1.0) for s in cand.sources], dtype=np.float64)

@@ -30,7 +30,7 @@ from labelfactory.schemas import PROPOSALS
 
 def run_frame(ctx: FrameContext[GBSConfig]) -> pa.Table:
     frame = ctx.frame
-    cfg = ctx.cfg.with_vocabulary(ctx.split.vocabulary)
+    cfg = ctx.section.with_vocabulary(ctx.split.vocabulary)
     return lift_frame(frame.points(), frame.cameras, ctx.inputs["detect2d"], cfg, lidar2ego=frame.lidar2ego)
 
 

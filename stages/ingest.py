@@ -48,7 +48,7 @@ def _check_image(cam) -> None:
 
 def run_frame(ctx: FrameContext[IngestConfig]) -> pa.Table:
     frame = ctx.frame
-    cfg = ctx.cfg
+    cfg = ctx.section
     points, dropped = read_points(frame.lidar_path, frame.lidar_format)  # validates shape and finiteness, names the file
     if dropped:
         log.warning("%s: frame %s: %d of %d points lie farther than %g m from the sensor and are dropped", frame.lidar_path,

@@ -51,7 +51,7 @@ def assign(gt_rects: np.ndarray, gt_classes: np.ndarray, det_rects: np.ndarray, 
 
 
 def run_frame(ctx: FrameContext[MatchConfig]) -> pa.Table:
-    cfg, split = ctx.cfg, ctx.split
+    cfg, split = ctx.section, ctx.split
     frame = ctx.frame
     gt = frame.gt.select(split.seen_mask(frame.gt.classes))  # unseen GT is dropped before anything else reads it
     dets = ctx.inputs["detect2d"].to_pydict()

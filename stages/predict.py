@@ -33,8 +33,8 @@ def setup(cfg: PredictConfig, config, artifacts):
 
 def run_frame(ctx: FrameContext[PredictConfig]) -> pa.Table:
     student, spec = ctx.state
-    with autocast(model_device(student), ctx.cfg.precision):
-        det = detect(student, collate([make_sample(ctx.frame, spec)]), score_threshold=ctx.cfg.score_threshold)[0]
+    with autocast(model_device(student), ctx.section.precision):
+        det = detect(student, collate([make_sample(ctx.frame, spec)]), score_threshold=ctx.section.score_threshold)[0]
     names = [student.cfg.vocabulary.classes[i] for i in det.labels.tolist()]
     return labels_table(ctx.frame_id, det.boxes, names, det.scores, "student",
                         [f"student:{ctx.frame_id}:{k}" for k in range(len(det))], [[] for _ in range(len(det))],

@@ -94,7 +94,7 @@ def teacher_pass(teacher, spec, frame, proposals: Boxes):
 
 
 def run_frame(ctx: FrameContext[RefineConfig]) -> pa.Table:
-    cfg = ctx.cfg
+    cfg = ctx.section
     teacher, spec, unseen = ctx.state
     proposals = read_boxes(ctx.inputs["gbs"], source="gbs")
     with autocast(model_device(teacher), cfg.precision):

@@ -71,7 +71,7 @@ class StudentItem:
 
 def training_items(ctx: FitContext[StudentStageConfig], cfg: StudentStageConfig, hpd: bool) -> list[StudentItem]:
     split = ctx.split
-    frames = [f for f in ctx.frames() if is_train_frame(f, ctx.config.holdout)]
+    frames = [f for f in ctx.frames() if is_train_frame(f, ctx.run_config.holdout)]
     ids = {f.frame_id for f in frames}
     source = {"gbs": "gbs", "pool": "fuse"}.get(cfg.labels)
     candidates = tables_by_frame(ctx.read(source), ids) if source else {}
@@ -98,7 +98,7 @@ def training_items(ctx: FitContext[StudentStageConfig], cfg: StudentStageConfig,
 
 
 def fit(ctx: FitContext[StudentStageConfig]) -> None:
-    cfg = ctx.cfg
+    cfg = ctx.section
     split = ctx.split
     mcfg = cfg.model.with_unseen(split.unseen, split.vocabulary)
     spec = InputSpec.for_student(mcfg)

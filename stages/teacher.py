@@ -156,7 +156,7 @@ def local_queries(frame: Frame, proposals: Boxes, matches, gt, jitter: LocalJitt
 
 def training_items(ctx: FitContext[TeacherStageConfig], cfg: TeacherStageConfig) -> list[TeacherItem]:
     split = ctx.split
-    frames = [f for f in ctx.frames() if is_train_frame(f, ctx.config.holdout)]
+    frames = [f for f in ctx.frames() if is_train_frame(f, ctx.run_config.holdout)]
     ids = {f.frame_id for f in frames}
     gbs = tables_by_frame(ctx.read("gbs"), ids)
     match = tables_by_frame(ctx.read("match"), ids)
@@ -179,7 +179,7 @@ def training_items(ctx: FitContext[TeacherStageConfig], cfg: TeacherStageConfig)
 
 
 def fit(ctx: FitContext[TeacherStageConfig]) -> None:
-    cfg = ctx.cfg
+    cfg = ctx.section
     split = ctx.split
     mcfg = cfg.model.with_unseen(split.unseen, split.vocabulary)
     spec = InputSpec.for_teacher(mcfg)

@@ -36,7 +36,7 @@ def setup(cfg: TeacherHeatmapsConfig, config, artifacts):
 
 
 def run_frame(ctx: FrameContext[TeacherHeatmapsConfig]) -> pa.Table:
-    cfg = ctx.cfg
+    cfg = ctx.section
     teacher, spec = ctx.state
     with autocast(model_device(teacher), cfg.precision):
         pred = predict(teacher, collate([make_sample(ctx.frame, spec)]), num_proposals=cfg.k)[0]

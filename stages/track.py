@@ -56,7 +56,7 @@ def passthrough(fuse: pa.Table) -> pa.Table:
 
 def track_run_scene(ctx: SceneContext[TrackConfig]) -> pa.Table:
     fuse = ctx.inputs["fuse"]
-    if len(ctx.frames) < 2 or not ctx.cfg.enabled:
+    if len(ctx.frames) < 2 or not ctx.section.enabled:
         if len(ctx.frames) < 2 and "one-frame" not in _NOTED:
             _NOTED.add("one-frame")
             log.warning("track: scenes of one frame (no sequence, e.g. KITTI object frames) are passed through unchanged")
@@ -70,7 +70,7 @@ def track_run_scene(ctx: SceneContext[TrackConfig]) -> pa.Table:
         poses=np.stack([lidar2global(f.ego2global, f.lidar2ego) for f in frames]),
         points=lambda k: frames[k].points(),
     )
-    cfg = ctx.cfg
+    cfg = ctx.section
     tracked, stats = track_scene(scene, rows[~is_gt], rows[is_gt], ctx.scene_id, cfg.association, cfg.refinement,
                                  cfg.recall)
     if stats.flicker_dropped:

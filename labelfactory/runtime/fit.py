@@ -85,8 +85,8 @@ def execute_fit(store: RunStore, stages: dict[str, Stage], stage: Stage, config,
     reader = _StageReader(store, stages)
     with store.new_artifact(stage.name) as out_dir:
         stage.fit(FitContext(
-            cfg=getattr(config, stage.name),
-            config=config,
+            section=getattr(config, stage.name),
+            run_config=config,
             out_dir=out_dir,
             work_dir=store.work_dir(stage.name, key),
             artifacts={n: store.artifact_dir(n) for n in stage.inputs if stages[n].kind == "fit"},

@@ -36,20 +36,21 @@ C = TypeVar("C", bound=BaseModel)
 
 
 class _RunConfigView:
-    """``split``: the run's seen/unseen class split, from ``self.config``."""
+    """``split``: the run's seen/unseen class split, from ``self.run_config``."""
 
-    config: Any
+    run_config: Any
 
     @property
     def split(self):
-        return self.config.classes.split_obj()
+        return self.run_config.classes.split_obj()
 
 
 @dataclass
 class FrameContext(_RunConfigView, Generic[C]):
     """Everything a source or map stage may read for one frame.
 
-    ``cfg``: the stage's own config section. ``config``: the whole run config (read-only).
+    ``section``: the stage's own config section (``[<stage>]``). ``run_config``: the whole run
+    config (read-only).
     ``split``: the run's seen/unseen class split. ``frame``: the frame (sensor data loaded lazily
     via ``frame.points()``). ``inputs``: for each upstream sharded stage, that stage's rows of this
     frame (a ``pa.Table``, possibly empty). ``artifacts``: for each upstream *fit* stage, its
@@ -58,8 +59,8 @@ class FrameContext(_RunConfigView, Generic[C]):
 
     frame_id: str
     frame: Frame
-    cfg: C
-    config: Any
+    section: C
+    run_config: Any
     inputs: dict[str, pa.Table]
     artifacts: dict[str, Path]
     state: Any = None
@@ -73,8 +74,8 @@ class SceneContext(_RunConfigView, Generic[C]):
 
     scene_id: str
     frames: list[Frame]
-    cfg: C
-    config: Any
+    section: C
+    run_config: Any
     inputs: dict[str, pa.Table]
     artifacts: dict[str, Path]
     state: Any = None
@@ -90,8 +91,8 @@ class FitContext(_RunConfigView, Generic[C]):
     crashes (resume checkpoints live there). ``progress(advance, **fields)`` updates the bar.
     """
 
-    cfg: C
-    config: Any
+    section: C
+    run_config: Any
     out_dir: Path
     work_dir: Path
     artifacts: dict[str, Path]

@@ -177,7 +177,7 @@ def execute_shard(task: ShardTask) -> dict:
     state = stage.setup(stage_cfg, cfg, artifacts) if stage.setup else None
 
     def make_ctx(frame_ids: list[str]) -> dict:
-        return {"cfg": stage_cfg, "config": cfg, "artifacts": artifacts, "state": state,
+        return {"section": stage_cfg, "run_config": cfg, "artifacts": artifacts, "state": state,
                 "inputs": {name: _rows_of(t, frame_ids) for name, t in upstream.items()}}
 
     failed: list[dict] = list(task.excluded)

@@ -85,7 +85,7 @@ def fit_context(cfg, run_dir: Path, stage: str, out_dir: Path, work_dir: Path,
     work_dir.mkdir(parents=True, exist_ok=True)
     ups = all_stages()[stage].inputs
     artifacts = {n: run_dir / n / "artifact" for n in ups if all_stages()[n].kind == "fit"}
-    return FitContext(cfg=getattr(cfg, stage), config=cfg, out_dir=out_dir, work_dir=work_dir, artifacts=artifacts,
+    return FitContext(section=getattr(cfg, stage), run_config=cfg, out_dir=out_dir, work_dir=work_dir, artifacts=artifacts,
                       read=read, frames=lambda: iter(frames))
 
 

@@ -39,7 +39,7 @@ class SceneEchoConfig(Section):
 
 
 def run_scene(ctx: SceneContext[SceneOrderConfig]) -> pa.Table:
-    if ctx.cfg.fail_scene and ctx.scene_id == ctx.cfg.fail_scene:
+    if ctx.section.fail_scene and ctx.scene_id == ctx.section.fail_scene:
         raise DataError("this scene is marked bad", where=f"scene {ctx.scene_id}", fix="unset scene_order.fail_scene")
     n = len(ctx.frames)
     return pa.table({
@@ -48,7 +48,7 @@ def run_scene(ctx: SceneContext[SceneOrderConfig]) -> pa.Table:
         "position": list(range(n)),
         "scene_frames": [n] * n,
         "scene_start": [ctx.frames[0].timestamp] * n,
-        "salt": [ctx.cfg.salt] * n,
+        "salt": [ctx.section.salt] * n,
     }, schema=SCHEMA)
 
 
