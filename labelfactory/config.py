@@ -72,10 +72,15 @@ class VocabularyTable(Section):
     class -> [l, w, h] metres for every class, ``half_turn`` / ``headingless`` classes (heading
     only up to a half turn / none; every other class has a full heading)."""
 
+    #: the vocabulary's name, shown in messages (a registered one, "nuscenes" or "kitti", may not be taken).
     name: str = "custom"
+    #: the detection classes, in order (the models' class channels).
     classes: list[str]
+    #: class -> [l, w, h] metres, for every class (GBS size priors).
     size_priors: dict[str, tuple[float, float, float]]
+    #: classes whose heading is defined only up to a half turn (no front/back).
     half_turn: list[str] = []
+    #: classes without a heading (e.g. cones); every other class has a full heading.
     headingless: list[str] = []
 
 

@@ -38,9 +38,14 @@ class FuseConfig(Section):
     the rectification moved it: measured in README, "The label pool")."""
 
     sources: list[str] = ["local", "global"]
+    #: IoU above which class-agnostic NMS drops the lower calibrated-score box.
     nms_iou: float = Field(default=0.5, gt=0.0, le=1.0)
+    #: the IoU of that NMS: "bev" (rotated footprint) or "3d".
     nms_mode: str = Field(default="bev", pattern="^(bev|3d)$")
+    #: source -> multiplier of its scores before min_score and NMS (a source not listed: 1.0); rows keep their
+    #: original score.
     source_weights: dict[str, float] = {"gbs": 0.85, "local": 1.0, "global": 0.95}
+    #: proposals whose calibrated score (score x source weight) is below this are dropped.
     min_score: float = Field(default=0.05, ge=0.0, le=1.0)
     seen_gt_overlap: float = Field(default=0.1, ge=0.0, le=1.0)  # BEV IoU above which a pseudo label is dropped
 

@@ -31,6 +31,7 @@ class IngestConfig(Section):
     """``require_images``: fail a frame whose camera image file is missing."""
 
     require_images: bool = True
+    #: fail a frame that has no camera at all (false: LiDAR-only frames pass).
     require_cameras: bool = True
     decode_images: bool = True  # decode every image once, so a corrupt file fails here, not in a later stage
 

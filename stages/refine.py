@@ -44,9 +44,14 @@ class RefineConfig(TorchSection):
     """How the teacher's boxes become rows (module doc); the teacher runs on ``device``
     (:mod:`labelfactory.models.device`)."""
 
+    #: class of a rectified proposal: "gbs" (the 2D detector's) or "teacher" (its most probable unseen class).
     local_class: Literal["gbs", "teacher"] = "gbs"
+    #: score of a rectified proposal: "gbs", "teacher" (its class probability) or "geometric" (their geometric
+    #: mean).
     local_score: Literal["gbs", "teacher", "geometric"] = "gbs"
+    #: global unseen-class detections written per frame at most (best first).
     global_top_k: int = Field(default=50, ge=0)
+    #: global detections scoring below this are not written.
     global_min_score: float = Field(default=0.1, ge=0.0, le=1.0)
 
 

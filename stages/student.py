@@ -49,14 +49,23 @@ class StudentTrainConfig(TrainConfig):
 class StudentStageConfig(TorchSection):
     """The student's training (on ``device``, :mod:`labelfactory.models.device`)."""
 
+    #: the student network.
     model: StudentConfig = StudentConfig()
+    #: the training loop.
     train: StudentTrainConfig = StudentTrainConfig()
+    #: the unseen-class training labels: "seen_gt" (none), "gbs" (GBS proposals) or "pool" (the fused pool).
     labels: Literal["seen_gt", "gbs", "pool"] = "pool"
+    #: unseen-class pseudo labels scoring below this are not trained on.
     pseudo_min_score: float = Field(default=0.2, ge=0.0, le=1.0)
+    #: pseudo labels with a larger BEV IoU with seen GT are dropped (1.0 keeps them all).
     max_seen_overlap: float = Field(default=0.1, ge=0.0, le=1.0)
+    #: seen GT needs this many LiDAR points to be a training label.
     min_gt_points: int = Field(default=1, ge=0)
+    #: training frames per step.
     frames_per_batch: int = Field(default=2, ge=1)
+    #: passes over the training frames (capped at train.steps; 0 = exactly train.steps).
     epochs: float = Field(default=4.0, ge=0.0)
+    #: seed of the weight initialisation.
     seed: int = 0
 
 

@@ -75,10 +75,15 @@ class LocalJitter(Section):
     (``docs/decisions/0003-local-jitter-off.md``).
     """
 
+    #: jittered copies per seen GT box added as local queries (0 = off).
     copies: int = Field(default=0, ge=0)
+    #: centre noise, metres (x and y; a third of it along z).
     center: float = Field(default=0.4, ge=0.0)
+    #: noise of the log size, per axis.
     log_size: float = Field(default=0.15, ge=0.0)
+    #: yaw noise, radians.
     yaw: float = Field(default=0.25, ge=0.0)
+    #: probability that a copy's heading is turned a half turn.
     flip: float = Field(default=0.25, ge=0.0, le=1.0)
 
 
@@ -91,14 +96,19 @@ class TeacherStageConfig(TorchSection):
     ``min_gt_points``: seen GT needs this many LiDAR points to be a global target. Training and the
     probes' calibration run on ``device`` (:mod:`labelfactory.models.device`)."""
 
+    #: the teacher network.
     model: TeacherConfig = TeacherConfig()
     train: TeacherTrainConfig = TeacherTrainConfig()
+    #: training frames per step.
     frames_per_batch: int = Field(default=2, ge=1)
+    #: passes over the training frames (capped at train.steps; 0 = exactly train.steps).
     epochs: float = Field(default=5.0, ge=0.0)
     pseudo_min_score: float = Field(default=0.2, ge=0.0, le=1.0)
     max_seen_overlap: float = Field(default=0.1, ge=0.0, le=1.0)
     min_gt_points: int = Field(default=1, ge=0)
+    #: jittered seen GT boxes as extra local queries (off by default).
     local_jitter: LocalJitter = LocalJitter()
+    #: seed of the weight initialisation and of the local jitter.
     seed: int = 0
 
 

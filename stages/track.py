@@ -39,6 +39,7 @@ class TrackConfig(Section):
     """``association``: gates and hysteresis; ``refinement``: the moving/static speed threshold;
     ``recall``: gap filling, flicker and track scores. ``enabled=false`` passes every row through."""
 
+    #: track the fused pool over scenes; false passes every row through untracked.
     enabled: bool = True
     association: AssociationConfig = AssociationConfig()
     refinement: RefinementConfig = RefinementConfig()

@@ -41,6 +41,8 @@ class DatasetConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
+    #: the dataset layout: a registered kind (synthetic, nuscenes, nuscenes-info, kitti, folder); it decides
+    #: the other keys.
     kind: str = DEFAULT_KIND
     #: dataset root; what it holds is the kind's layout (see the adapter's module docstring).
     root: str = "data/synthetic"

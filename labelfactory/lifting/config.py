@@ -54,6 +54,7 @@ PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
 class GBSConfig(Section):
     """The ``gbs`` section: lift every 2D detection to a 3D box from LiDAR geometry alone."""
 
+    #: the lifting algorithm and its shared defaults: "default" (ours) or "fnp" (Find n' Propagate).
     preset: Literal["default", "fnp"] = "default"
     #: detections scoring below this are not lifted.
     score_threshold: float = Field(0.05, ge=0.0, le=1.0)
@@ -61,6 +62,7 @@ class GBSConfig(Section):
     size_priors: dict[str, Size] = Field(default_factory=lambda: dict(COMMON_SIZE_PRIORS))
     #: keep detections without LiDAR support (geometric box, score x ``empty_score_scale``).
     keep_empty: bool = True
+    #: score multiplier of a kept detection without LiDAR support (keep_empty).
     empty_score_scale: float = Field(0.3, ge=0.0, le=1.0)
     #: ``score = score_2d * (1 - geo_weight + geo_weight * score_geo)`` (default preset; fnp keeps
     #: the 2D score as FnP does).
@@ -71,10 +73,15 @@ class GBSConfig(Section):
     #: centres closer than ``merge_distance`` m; at most one per camera) into one box: the
     #: per-camera box that best explains all their 2D boxes and returns.
     merge_cameras: bool = True
+    #: BEV IoU above which same-class proposals of different cameras merge (merge_cameras).
     merge_bev_iou: float = Field(0.1, ge=0.0, le=1.0)
+    #: centre distance below which they merge too, metres.
     merge_distance: float = Field(1.0, ge=0.0)
+    #: search knobs of the fnp preset.
     fnp: FnPParams = FnPParams()
+    #: search knobs of the default preset.
     search: SearchParams = SearchParams()
+    #: ground estimation of the LiDAR sweep (ground returns never support a box).
     ground: GroundParams = GroundParams()
 
     @model_validator(mode="before")
@@ -130,6 +137,7 @@ class DiscoveryConfig(Section):
     #: objectness = fit_weight * projected IoU + (1 - fit_weight) * fill; ``score = score_2d *
     #: objectness``.
     fit_weight: float = Field(0.5, ge=0.0, le=1.0)
+    #: ground estimation of the LiDAR sweep (ground returns are left out of the clustering).
     ground: GroundParams = GroundParams()
     #: returns nearer than this camera depth are ignored.
     min_depth: float = Field(1.0, ge=0)

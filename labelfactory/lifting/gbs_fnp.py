@@ -57,6 +57,7 @@ class FnPParams(BaseModel):
     num_depths: int = Field(6, ge=1)
     #: yaws in ``linspace(yaw_range[0], yaw_range[1], num_yaws)`` (``num_rotations``).
     num_yaws: int = Field(10, ge=1)
+    #: [first, last] yaw of those candidates, radians.
     yaw_range: tuple[float, float] = (0.0, float(np.pi))
     #: size multipliers of the class prior (``linspace(size_min, size_max, num_sizes)``).
     size_scales: tuple[float, ...] = (0.957,)
@@ -68,6 +69,7 @@ class FnPParams(BaseModel):
     min_projected_iou: float = Field(0.3, ge=0, le=1)
     #: weights of the normalised point count and of the IoU (``dns_w``, ``iou_w``).
     density_weight: float = 1.0
+    #: weight of the projected IoU in a candidate's score.
     iou_weight: float = 1.0
 
 

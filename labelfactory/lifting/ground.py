@@ -32,19 +32,30 @@ class GroundParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
+    #: side of the BEV cells the sweep is binned into, metres (one ground candidate each).
     cell: float = Field(2.0, gt=0)
+    #: returns nearer than this (BEV distance to the sensor, metres) are left out of the fit.
     min_range: float = Field(3.0, ge=0)
+    #: returns farther than this (BEV distance, metres) are left out of the fit.
     max_range: float = Field(80.0, gt=0)
     #: the cell's ground candidate is its (low_rank + 1)-th lowest return.
     low_rank: int = Field(1, ge=0)
+    #: RANSAC plane hypotheses tried.
     ransac_iterations: int = Field(128, ge=1)
+    #: RANSAC inlier band around the plane, metres.
     ransac_band: float = Field(0.25, gt=0)
+    #: the plane's normal must be within this of +z, degrees.
     max_tilt_deg: float = Field(12.0, gt=0, lt=90)
+    #: a cell's residual to the plane joins the local relief only within this, metres.
     max_residual: float = Field(0.5, gt=0)
+    #: a residual joins only when at most this above the lowest residual of its 5 x 5 neighbourhood (rejects
+    #: roofs, walls), metres.
     step_tolerance: float = Field(0.3, ge=0)
+    #: Gaussian sigma (cells) that smooths the relief and extends it into empty cells.
     smooth_cells: float = Field(1.5, gt=0)
     #: returns less than this above the ground are ground.
     tolerance: float = Field(0.25, ge=0)
+    #: seed of the RANSAC sampling.
     seed: int = 0
 
 

@@ -76,53 +76,86 @@ class TeacherConfig(_DetectorModel):
     Defaults: the 2-core budget model (64 x 64 BEV of 1.6 m over ±51.2 m, 192 x 96 images, camera
     BEV + LiDAR occupancy: the factory has the LiDAR, and box corrections need its geometry)."""
 
+    #: the BEV raster the teacher predicts on (metres; finer cells cost time and memory quadratically).
     grid: BEVGrid = BEVGrid(cell=1.6)
+    #: width in pixels every camera image is resized to before the image CNN.
     image_width: int = 192
+    #: height in pixels every camera image is resized to before the image CNN.
     image_height: int = 96
     image_encoder_width: int = 24  # width of the image CNN's first stage
     image_features: int = 48  # channels lifted to BEV per height
+    #: heights in [grid.z_min, grid.z_max) at which image features are sampled into BEV (Simple-BEV lifting).
     lift_heights: int = 8
     bev_channels: int = 48  # BEV_t channels = decoder width (multiple of 4)
+    #: stride-2 levels of the BEV U-Net (the grid must divide by 2**bev_levels).
     bev_levels: int = 2
+    #: add a LiDAR occupancy BEV to the camera BEV (false: camera only).
     lidar: bool = True
+    #: height bins of the LiDAR occupancy BEV (with lidar = true).
     lidar_z_bins: int = 8
+    #: LiDAR points kept per frame inside the grid (uniform subsample seeded by the frame id).
     max_points: int = 60_000
     # Global stream.
+    #: heatmap peaks (top-K over classes and cells) decoded as global-stream queries per frame.
     num_queries: int = 100
+    #: max-pool window (cells, odd) a heatmap peak must dominate; 1 = no suppression.
     peak_kernel: int = 3
+    #: DEC_phi: "transformer" (self- and cross-attention to BEV) or "mlp" (no attention, cheapest).
     decoder_kind: Literal["transformer", "mlp"] = "transformer"
+    #: layers of DEC_phi.
     decoder_layers: int = 2
+    #: attention heads of DEC_phi (bev_channels must divide by it).
     decoder_heads: int = 4
+    #: hidden width of DEC_phi's feed-forward blocks.
     decoder_ffn: int = 96
     memory_pool: int = 1  # BEV_t is average-pooled by this factor before cross-attention
+    #: CenterPoint min overlap that sets each box's heatmap Gaussian radius (smaller = wider Gaussian).
     gaussian_overlap: float = 0.1
+    #: smallest heatmap Gaussian radius, cells.
     min_radius: int = 2
+    #: weight of the class (focal) cost in the global stream's Hungarian matching.
     match_cls: float = 0.15
+    #: weight of the BEV centre distance (normalised by the grid extent) in the matching cost.
     match_center: float = 0.25
+    #: weight of 1 - size IoU (dimensions at a common centre) in the matching cost.
     match_size: float = 0.25
+    #: queries farther than this (metres, BEV) from a target may not match it; unset = no gate.
     match_max_center_distance: float | None = None
+    #: queries whose size IoU with a target is below this may not match it (0 = no gate).
     match_min_size_iou: float = 0.0
     # Loss weights.
+    #: classes whose channels get unseen_cls_weight; set by the teacher stage from [classes].
     unseen_classes: tuple[str, ...] = ()
+    #: heatmap and classification loss weight of unseen-class channels (their targets are pseudo labels).
     unseen_cls_weight: float = 0.45
+    #: weight of the heatmap focal loss in the total loss.
     heatmap_weight: float = 1.0
+    #: weight of the global stream's classification loss.
     cls_weight: float = 1.0
+    #: weight of the global stream's L1 box-code loss.
     box_weight: float = 0.25
+    #: weight of the local stream's (and transfer probes') correction, class and flip losses.
     lambda_rect: float = 1.0
     # Local stream: LiDAR points around each query box (0 = no point encoding), its window
     # (max(scale x half extent, half extent + margin metres) per axis).
+    #: LiDAR points sampled around each local query box for its point encoding (0 = none).
     local_points: int = 64
+    #: that window's half extent per axis is max(scale x box half extent, half extent + margin).
     local_window_scale: float = 1.5
+    #: that window's margin, metres.
     local_window_margin: float = 1.0
     # Where the centre/size part of the local correction comes from: DEC_phi's output, or a head on
     # the box-normalised point encoding alone (scale-free evidence, no class appearance). Neither
     # transfers to unseen classes on synthetic novel4 (README, "The label pool"); "points" is the
     # default because it also learned the seen classes' headings best there (trailer yaw).
+    #: source of the local centre/size correction: "points" (point encoding alone) or "decoder" (DEC_phi).
     local_geometry: Literal["decoder", "points"] = "points"
     # Leave-one-seen-class-out transfer probes (labelfactory.models.transfer; need local_points > 0):
     # unseen classes get their validated correction. Off: the local stream's own, all of it.
+    #: leave-one-seen-class-out probes give unseen classes a validated correction (needs local_points > 0).
     transfer_probes: bool = True
     # Inference.
+    #: global-stream detections scoring below this are dropped at inference.
     score_threshold: float = 0.05
     max_log_scale: float = 2.0  # local corrections scale sizes by at most exp(±this)
     flip_threshold: float = 0.5  # a seen-class local box turns a half turn when P(flip) exceeds this
@@ -172,14 +205,21 @@ class TeacherConfig(_DetectorModel):
 class HPDConfig(_Model):
     """Heatmap Proposal Distillation (BEVOpen3D eq. 13) schedule and weights."""
 
+    #: distil the teacher's heatmap proposals (teacher_heatmaps) into the student's heatmap.
     enabled: bool = False
+    #: training steps before HPD starts.
     warmup_steps: int = 200
     interval: int = 1  # apply every ``interval`` steps after the warm-up
+    #: top-K heatmap proposals of the student matched to the teacher's.
     k: int = 100
     radius: float = 2.0  # rho, metres
+    #: weight of the squared class-probability distance of a matched pair.
     lambda_prior: float = 1.0
+    #: weight of the absolute peak-confidence difference of a matched pair.
     lambda_score: float = 1.0
+    #: weight of the HPD loss in the student's total loss.
     weight: float = 1.0
+    #: max-pool window (cells, odd) of the student's proposal peaks.
     peak_kernel: int = 3
 
     def active(self, step: int) -> bool:
@@ -191,27 +231,48 @@ class StudentConfig(_DetectorModel):
     """LiDAR-only CenterPoint-style student. Defaults: the 2-core budget model (128 x 128 BEV of
     0.8 m over ±51.2 m, widths 16-32)."""
 
+    #: the BEV raster the student predicts on (metres; finer cells cost time and memory quadratically).
     grid: BEVGrid = BEVGrid()
+    #: LiDAR points kept per frame inside the grid (uniform subsample seeded by the frame id).
     max_points: int = 60_000
+    #: feature channels of the PointPillars encoder.
     pillar_channels: int = 16
+    #: base width of the BEV U-Net (doubling per level, capped at 4x).
     backbone_channels: int = 32
+    #: stride-2 levels of the BEV U-Net (the grid must divide by 2**backbone_levels).
     backbone_levels: int = 2
+    #: residual blocks per U-Net level.
     backbone_blocks: int = 1
+    #: width of the heatmap and box heads.
     head_channels: int = 32
+    #: also regress velocity (vx, vy, m/s), supervised where a label has one; else velocity is NaN.
     with_velocity: bool = False
+    #: CenterPoint min overlap that sets each box's heatmap Gaussian radius (smaller = wider Gaussian).
     gaussian_overlap: float = 0.1
+    #: smallest heatmap Gaussian radius, cells.
     min_radius: int = 2
+    #: classes whose channels get unseen_cls_weight; set by the student stage from [classes].
     unseen_classes: tuple[str, ...] = ()
+    #: heatmap loss weight of unseen-class channels (their targets are pseudo labels).
     unseen_cls_weight: float = 1.0
+    #: weight of the heatmap focal loss in the total loss.
     heatmap_weight: float = 1.0
+    #: weight of the masked L1 box-code regression loss.
     reg_weight: float = 0.25
+    #: weight of the velocity components within the regression loss (with_velocity).
     velocity_code_weight: float = 0.2
     # Decoding.
+    #: max-pool window (cells, odd) a heatmap peak must dominate; 1 = no suppression.
     peak_kernel: int = 3
+    #: heatmap peaks decoded per frame before the score threshold and NMS.
     pre_max: int = 500
+    #: decoded boxes below this score are dropped (the predict stage passes its own threshold).
     score_threshold: float = 0.1
+    #: BEV IoU above which class-aware rotated NMS drops the lower-scoring box.
     nms_iou: float = 0.2
+    #: boxes kept per frame after NMS.
     max_detections: int = 200
+    #: Heatmap Proposal Distillation from the teacher (off by default).
     hpd: HPDConfig = HPDConfig()
 
     @model_validator(mode="after")
@@ -240,13 +301,23 @@ class StudentConfig(_DetectorModel):
 class TrainConfig(_Model):
     """The generic training loop: AdamW, linear warm-up then cosine decay, gradient clipping."""
 
+    #: training steps at most (the stage's epochs may stop it earlier).
     steps: int = 2000
+    #: peak AdamW learning rate.
     lr: float = 2e-3
+    #: AdamW weight decay.
     weight_decay: float = 1e-2
+    #: linear warm-up steps before the cosine decay (capped at a fifth of the steps).
     warmup_steps: int = 50
+    #: learning rate at the end of the cosine decay, as a fraction of lr.
     min_lr_ratio: float = 0.05
+    #: gradient-norm clipping threshold per parameter group (0 = no clipping).
     grad_clip: float = 10.0
+    #: seed of the frame order of the batches and of the training RNG.
     seed: int = 0
+    #: steps between checkpoints in the fit work directory (a killed run resumes from the last).
     checkpoint_every: int = 200
+    #: newest checkpoints kept; older ones are deleted.
     keep_checkpoints: int = 2
+    #: steps between refreshes of the losses shown with the training progress.
     log_every: int = 10

@@ -19,12 +19,19 @@ class BEVGrid(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
+    #: rear edge of the grid along the LiDAR x axis, metres.
     x_min: float = -51.2
+    #: front edge along x, metres (x_max - x_min must be a whole number of cells).
     x_max: float = 51.2
+    #: right edge along the LiDAR y axis, metres.
     y_min: float = -51.2
+    #: left edge along y, metres (y_max - y_min must be a whole number of cells).
     y_max: float = 51.2
+    #: lowest height the model looks at (points below are cropped), metres.
     z_min: float = -5.0
+    #: highest height the model looks at (points above are cropped), metres.
     z_max: float = 3.0
+    #: side of a square BEV cell, metres.
     cell: float = 0.8
 
     @model_validator(mode="after")

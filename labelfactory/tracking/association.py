@@ -33,15 +33,25 @@ _BLOCKED = 1e9
 class AssociationConfig(Section):
     """Gates (m, m/s, s) and hysteresis of the association; see the module doc."""
 
+    #: base association gate, metres (BEV distance of a box to a track's predicted centre; + 3 sigma).
     gate_m: float = Field(default=2.0, gt=0.0)
+    #: the gate is capped at gate_m + max_speed x dt: no object moves faster, m/s.
     max_speed: float = Field(default=20.0, gt=0.0)
+    #: a box joins a track only if their BEV footprints (l x w) differ by at most this factor.
     size_ratio: float = Field(default=2.5, ge=1.0)
+    #: observations that turn a tentative track into a confirmed one.
     confirm_hits: int = Field(default=2, ge=1)
+    #: frames without a box after which a tentative track dies.
     tentative_misses: int = Field(default=1, ge=0)
+    #: seconds without a box after which a confirmed track dies.
     max_gap_s: float = Field(default=2.0, ge=0.0)
+    #: lists of classes that may share a track (e.g. [["car", "truck"]]); empty = one group per class.
     groups: list[list[str]] = []
+    #: white-noise acceleration of the constant-velocity Kalman filter, m/s^2 per axis.
     accel_std: float = Field(default=2.0, gt=0.0)
+    #: measurement noise of an observed BEV centre, metres per axis.
     meas_std: float = Field(default=0.5, gt=0.0)
+    #: velocity uncertainty of a new track (it starts at zero velocity), m/s.
     init_speed_std: float = Field(default=10.0, gt=0.0)
 
     def group_of(self, class_name: str) -> str:

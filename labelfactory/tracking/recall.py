@@ -21,13 +21,21 @@ from labelfactory.geometry.boxes import count_points_in_boxes
 class RecallConfig(Section):
     """Knobs of recall, flicker and track scores (see the module doc)."""
 
+    #: give a confirmed track's box to frames of its lifetime where it has none (with LiDAR support).
     fill_gaps: bool = True
+    #: LiDAR returns an added box needs (its bottom ground_clearance left out).
     min_points: int = Field(default=1, ge=1)
+    #: bottom of the box, metres, whose returns do not count as support (ground returns).
     ground_clearance: float = Field(default=0.15, ge=0.0)
+    #: an added box may overlap no other box of the frame above this BEV IoU.
     max_overlap: float = Field(default=0.1, ge=0.0, le=1.0)
+    #: a track seen in one frame only with a score below this is dropped.
     flicker_score: float = Field(default=0.3, ge=0.0, le=1.0)
+    #: replace every box's score by its track's score (mean score x min(1, observations / full_support)).
     rescore: bool = True
+    #: observations a track needs for a full track score.
     full_support: int = Field(default=3, ge=1)
+    #: an added box's score is the track's score times this.
     added_factor: float = Field(default=0.8, gt=0.0, le=1.0)
 
 

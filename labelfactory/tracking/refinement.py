@@ -39,9 +39,13 @@ class RefinementConfig(Section):
     """``speed_threshold`` (m/s): above it a track or frame counts as moving."""
 
     speed_threshold: float = Field(default=1.0, ge=0.0)
+    #: raise a track's box height to the top_percentile of the returns above its footprint when higher.
     refit_height: bool = True
+    #: returns up to this far above the box count for that height, metres.
     headroom: float = Field(default=1.0, ge=0.0)
+    #: returns (over all observed frames) the height refit needs; fewer keep the height.
     min_returns: int = Field(default=10, ge=1)
+    #: the percentile of the returns' heights above the box bottom taken as the height.
     top_percentile: float = Field(default=98.0, gt=0.0, le=100.0)
 
 
