@@ -55,6 +55,9 @@ GT_STRUCT = pa.struct(
         pa.field("num_points", pa.int32()),
         pa.field("vx", _FLOAT),
         pa.field("vy", _FLOAT),
+        pa.field("attribute", pa.string(), metadata={
+            "doc": "nuScenes attribute name (vehicle.parked, pedestrian.moving, ...); '' when the dataset has none "
+                   "for the box (devkit convention: such a box is left out of the attribute error)"}),
     ]
 )
 

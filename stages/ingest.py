@@ -67,5 +67,5 @@ def run_frame(ctx: FrameContext[IngestConfig]) -> pa.Table:
     return frames_table([frame_to_row(frame, points.shape[0])])
 
 
-STAGE = Stage(name="ingest", version="2", kind="source", config_type=IngestConfig, inputs=(), schema=FRAMES,
+STAGE = Stage(name="ingest", version="3", kind="source", config_type=IngestConfig, inputs=(), schema=FRAMES,
               run_frame=run_frame, uses=("dataset",), description="frame index from the dataset adapter")

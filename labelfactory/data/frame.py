@@ -55,13 +55,15 @@ class GTBoxes:
     """Ground-truth boxes of a frame. ``boxes`` (N, 7) in the box convention; ``classes`` (N,)
     detection-class names; ``num_points`` (N,) LiDAR points in each box; ``ids`` (N,) stable
     per-dataset annotation ids (nuScenes annotation token, ``<frame>:<k>`` elsewhere);
-    ``velocity`` (N, 2) m/s in the lidar frame (NaN when unknown)."""
+    ``velocity`` (N, 2) m/s in the lidar frame (NaN when unknown); ``attributes`` (N,) nuScenes
+    attribute names, '' where the dataset gives none (None: '' for every box)."""
 
     boxes: np.ndarray
     classes: np.ndarray
     num_points: np.ndarray
     ids: np.ndarray
     velocity: np.ndarray | None = None
+    attributes: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         b = np.asarray(self.boxes, dtype=np.float64).reshape(-1, BOX_DIM)
@@ -75,6 +77,10 @@ class GTBoxes:
         object.__setattr__(self, "num_points", np.asarray(self.num_points, dtype=np.int64))
         object.__setattr__(self, "ids", np.asarray(self.ids, dtype=object))
         object.__setattr__(self, "velocity", vel)
+        attrs = np.full(n, "", dtype=object) if self.attributes is None else np.asarray(self.attributes, dtype=object)
+        if attrs.shape != (n,):
+            raise DataError(f"GT attributes has {attrs.size} entries for {n} boxes")
+        object.__setattr__(self, "attributes", attrs)
 
     def __len__(self) -> int:
         return self.boxes.shape[0]
@@ -84,7 +90,8 @@ class GTBoxes:
         return cls(np.zeros((0, BOX_DIM)), np.zeros(0, dtype=object), np.zeros(0, np.int64), np.zeros(0, dtype=object))
 
     def select(self, mask: np.ndarray) -> "GTBoxes":
-        return GTBoxes(self.boxes[mask], self.classes[mask], self.num_points[mask], self.ids[mask], self.velocity[mask])
+        return GTBoxes(self.boxes[mask], self.classes[mask], self.num_points[mask], self.ids[mask], self.velocity[mask],
+                       self.attributes[mask])
 
 
 @dataclass(frozen=True)

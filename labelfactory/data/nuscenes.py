@@ -14,6 +14,9 @@ Conversions (devkit semantics, without the devkit):
 * Velocity: ``NuScenes.box_velocity`` (centred difference of the previous/next annotation
   translations, one-sided at track ends, NaN for isolated annotations or a gap > 1.5 s, 3 s
   when centred), then, as mmdetection3d's converter does, ``(vx, vy, 0)`` rotated into the lidar frame.
+* Attribute: the name of the annotation's one ``attribute_tokens`` entry in ``attribute.json``, ''
+  without one; more than one is an error, as in the devkit's ``load_gt``. ``attribute.json`` may be
+  absent when no annotation has an attribute token.
 """
 
 from __future__ import annotations
@@ -34,11 +37,13 @@ from labelfactory.geometry.rotations import quaternion_to_matrix, yaw_of
 from labelfactory.errors import DataError, UnknownClassError
 from labelfactory.geometry.boxes import normalize_yaw
 
-#: Tables the adapter reads; ``attribute``, ``visibility``, ``log`` and ``map`` are not needed.
+#: Tables the adapter needs; ``attribute`` is read when present (:data:`ATTRIBUTE_TABLE`),
+#: ``visibility``, ``log`` and ``map`` are not read.
 REQUIRED_TABLES: tuple[str, ...] = (
     "scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor",
     "sample_annotation", "instance", "category",
 )
+ATTRIBUTE_TABLE = "attribute"
 LIDAR_CHANNEL = "LIDAR_TOP"
 #: nuScenes camera channels in the devkit's order.
 NUSCENES_CAMERAS: tuple[str, ...] = (
@@ -115,18 +120,23 @@ class NuScenesAdapter:
                             fix="set dataset.root to the folder holding the version folder and dataset.version to its name")
         tables = {}
         for table in REQUIRED_TABLES:
-            path = self.table_dir / f"{table}.json"
-            try:
-                records = json.loads(path.read_text())
-            except FileNotFoundError:
-                raise DataError(f"nuScenes table {table}.json is missing", where=path,
-                                fix="copy the complete table folder of this version") from None
-            except (OSError, ValueError) as exc:
-                raise DataError(f"nuScenes table unreadable: {exc}", where=path, fix="re-copy the table file") from None
-            if not isinstance(records, list):
-                raise DataError("nuScenes table must be a JSON list of records", where=path, fix="re-copy the table file")
-            tables[table] = records
+            tables[table] = self._read_table(self.table_dir / f"{table}.json")
+        path = self.table_dir / f"{ATTRIBUTE_TABLE}.json"
+        tables[ATTRIBUTE_TABLE] = self._read_table(path) if path.exists() else []
         return tables
+
+    @staticmethod
+    def _read_table(path: Path) -> list[dict]:
+        try:
+            records = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise DataError(f"nuScenes table {path.name} is missing", where=path,
+                            fix="copy the complete table folder of this version") from None
+        except (OSError, ValueError) as exc:
+            raise DataError(f"nuScenes table unreadable: {exc}", where=path, fix="re-copy the table file") from None
+        if not isinstance(records, list):
+            raise DataError("nuScenes table must be a JSON list of records", where=path, fix="re-copy the table file")
+        return records
 
     def _index(self, t: dict[str, list[dict]]) -> None:
         """Token lookups, validated category map, keyframes per sample, annotations per sample, frame order."""
@@ -135,6 +145,7 @@ class NuScenesAdapter:
         self._ego = {r["token"]: r for r in t["ego_pose"]}
         self._ann = {r["token"]: r for r in t["sample_annotation"]}
         self._instance_category = {r["token"]: r["category_token"] for r in t["instance"]}
+        self._attribute_name = {r["token"]: r["name"] for r in t[ATTRIBUTE_TABLE]}
         self._index_categories(t["category"])
         self._index_sample_data(t["sensor"], t["sample_data"])
         self._sample_anns: dict[str, list[dict]] = defaultdict(list)
@@ -205,6 +216,7 @@ class NuScenesAdapter:
             "ego": [self._ego.get(sd["ego_pose_token"]) for sd in sds],
             "anns": anns,
             "categories": [self._category_name.get(self._instance_category.get(a["instance_token"], ""), "") for a in anns],
+            "attributes": [[self._attribute_name.get(tok, "") for tok in a.get("attribute_tokens", [])] for a in anns],
             "neighbours": [(n["translation"], self._samples.get(n["sample_token"], {}).get("timestamp"))
                            for n in neighbours if n is not None],
         }
@@ -317,7 +329,22 @@ class NuScenesAdapter:
             num_points=np.array([int(a["num_lidar_pts"]) for a in anns], dtype=np.int64),
             ids=np.array([a["token"] for a in anns], dtype=object),
             velocity=velocity,
+            attributes=np.array([self._attribute_of(a) for a in anns], dtype=object),
         )
+
+    def _attribute_of(self, ann: dict) -> str:
+        """The annotation's attribute name, '' without one (devkit ``load_gt``: more than one is an error)."""
+        tokens = ann.get("attribute_tokens") or []
+        if len(tokens) > 1:
+            raise DataError(f"annotation {ann['token']} has {len(tokens)} attribute tokens, the devkit allows at most one",
+                            where=self.table_dir / "sample_annotation.json", fix="keep one attribute per annotation")
+        if not tokens:
+            return ""
+        if tokens[0] not in self._attribute_name:
+            raise DataError(f"annotation {ann['token']} refers to attribute {tokens[0]!r}, which is not in "
+                            f"{ATTRIBUTE_TABLE}.json", where=self.table_dir / f"{ATTRIBUTE_TABLE}.json",
+                            fix="copy the attribute.json of this nuScenes version with the annotations")
+        return str(self._attribute_name[tokens[0]])
 
     def _class_of(self, ann: dict) -> str | None:
         return self._category_class[self._instance_category[ann["instance_token"]]]

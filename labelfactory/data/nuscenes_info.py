@@ -12,6 +12,12 @@ holds everything in the lidar frame:
   ``bbox_label_3d`` into ``metainfo.categories`` (-1 = not a detection class), ``num_lidar_pts``,
   ``velocity`` (vx, vy) in the lidar frame.
 * ``cam_instances[CAM]``: projected 2D boxes ``bbox = (x1, y1, x2, y2)`` with ``bbox_label``.
+* Attributes: mmdetection3d's converter puts ``attr_label`` (an index into
+  :data:`MMDET3D_ATTRIBUTES`, the annotation's first attribute token) on the camera instances
+  only; a GT box takes the ``attr_label`` of its own instance when the info has one there, else of
+  the camera instances of its class whose ``bbox_3d`` centre is its centre through that camera's
+  ``lidar2cam`` (within :data:`CAM_MATCH_M`), else '' (a box seen by no camera). An info without
+  any ``attr_label`` gives '' everywhere and a warning, once per file.
 
 Relative file names resolve against the .pkl's folder, then against ``samples/<channel>/``
 under it (mmdetection3d's default data prefix).
@@ -25,6 +31,7 @@ path, size, mtime and inode), so the driver reads it once per run and each worke
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Literal
 
@@ -39,6 +46,16 @@ from labelfactory.errors import DataError, UnknownClassError
 from labelfactory.geometry.boxes import normalize_yaw
 
 LIDAR_CHANNEL = "LIDAR_TOP"
+#: mmdetection3d's ``nus_attributes``, indexed by ``attr_label``; 'None' is no attribute ('').
+MMDET3D_ATTRIBUTES: tuple[str, ...] = (
+    "cycle.with_rider", "cycle.without_rider", "pedestrian.moving", "pedestrian.standing",
+    "pedestrian.sitting_lying_down", "vehicle.moving", "vehicle.parked", "vehicle.stopped", "None",
+)
+#: a camera instance is a GT box's when their centres agree this closely (metres, camera frame).
+CAM_MATCH_M = 1e-3
+
+log = logging.getLogger(__name__)
+_WARNED_NO_ATTRIBUTES: set[Path] = set()
 
 
 class NuScenesInfoAdapter:
@@ -200,7 +217,51 @@ class NuScenesInfoAdapter:
             num_points=np.array([int(inst["num_lidar_pts"]) for _, inst in keep], dtype=np.int64),
             ids=np.array([f"{frame_id}:{k}" for k, _ in keep], dtype=object),
             velocity=velocity,
+            attributes=self._attributes(entry, [inst for _, inst in keep], boxes[:, :3], where),
         )
+
+    def _attributes(self, entry: dict, instances: list[dict], centres: np.ndarray, where: str) -> np.ndarray:
+        """Attribute names (N,) of the kept ``instances`` (LiDAR ``centres`` (N, 3)); see the module docstring."""
+        def name(label: object) -> str:
+            try:
+                attr = MMDET3D_ATTRIBUTES[int(label)]
+            except (IndexError, TypeError, ValueError):
+                raise DataError(f"attr_label {label!r} is not an index into mmdetection3d's nuScenes attributes "
+                                f"{MMDET3D_ATTRIBUTES}", where=where, fix="re-create the info file") from None
+            return "" if attr == "None" else attr
+
+        found: list[set[str]] = [{name(inst["attr_label"])} if "attr_label" in inst else set() for inst in instances]
+        labels = np.array([int(inst["bbox_label_3d"]) for inst in instances])
+        any_label = any("attr_label" in inst for inst in instances)
+        for cam, cam_insts in entry.get("cam_instances", {}).items():
+            cam_insts = [c for c in cam_insts if "attr_label" in c and c.get("bbox_3d") is not None]
+            if not cam_insts:
+                continue
+            any_label = True
+            lidar2cam = _matrix(entry.get("images", {}).get(cam, {}).get("lidar2cam"), (4, 4), f"{cam} lidar2cam", where)
+            in_cam = centres @ lidar2cam[:3, :3].T + lidar2cam[:3, 3]
+            cam_centres = np.array([c["bbox_3d"][:3] for c in cam_insts], dtype=np.float64).reshape(-1, 3)
+            same = (np.linalg.norm(in_cam[:, None] - cam_centres[None], axis=2) < CAM_MATCH_M) & (
+                labels[:, None] == np.array([int(c.get("bbox_label_3d", -1)) for c in cam_insts])[None])
+            for i, j in zip(*np.nonzero(same)):
+                found[i].add(name(cam_insts[j]["attr_label"]))
+        clash = [i for i, f in enumerate(found) if len(f) > 1]
+        if clash:
+            raise DataError(f"GT boxes {clash[:5]} get different attributes from their instances / camera instances "
+                            f"({[sorted(found[i]) for i in clash[:5]]})", where=where, fix="re-create the info file")
+        if not any_label and self.info_path not in _WARNED_NO_ATTRIBUTES:
+            _WARNED_NO_ATTRIBUTES.add(self.info_path)
+            log.warning("%s: no attr_label in instances or cam_instances: GT attributes are '' and the attribute "
+                        "error (AAE) is not measured on this dataset", self.info_path)
+        return np.array([next(iter(f)) if f else "" for f in found], dtype=object)
+
+
+def _restore(cls: type, state: dict) -> NuScenesInfoAdapter:
+    """An adapter of :meth:`NuScenesInfoAdapter.for_frames` from its pickled state."""
+    adapter = cls.__new__(cls)
+    adapter.__dict__.update(state)
+    return adapter
+
 
 
 def _find_info_file(root: Path, info_file: str) -> Path:

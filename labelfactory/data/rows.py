@@ -58,6 +58,7 @@ def frame_to_row(frame: Frame, num_points: int) -> dict:
                 "num_points": int(gt.num_points[i]),
                 "vx": float(gt.velocity[i, 0]),
                 "vy": float(gt.velocity[i, 1]),
+                "attribute": str(gt.attributes[i]),
             }
             for i in range(len(gt))
         ],
@@ -89,6 +90,7 @@ def frame_from_row(row: dict) -> Frame:
         num_points=np.array([b["num_points"] for b in g], dtype=np.int64),
         ids=np.array([b["gt_id"] for b in g], dtype=object),
         velocity=np.array([[b["vx"], b["vy"]] for b in g], dtype=np.float64).reshape(-1, 2),
+        attributes=np.array([b.get("attribute") or "" for b in g], dtype=object),
     )
     return Frame(
         frame_id=row["frame_id"],

@@ -4,8 +4,9 @@ The inverse of both adapters' conversions: lidar-frame boxes go to the GLOBAL fr
 ``size = (w, l, h)`` and (w, x, y, z) quaternions, camera ego poses are solved from the stored
 ``lidar2cam``, and each annotation with a known velocity gets a previous and a next annotation
 (in neighbour keyframes ``dt`` seconds away) displaced by ``-dt * v`` / ``+dt * v`` in the global
-frame, so ``box_velocity`` has a track to differentiate. Loading the result with the nuScenes
-adapter must reproduce the info adapter's frame.
+frame, so ``box_velocity`` has a track to differentiate. Each annotation carries the attribute
+the info adapter reads for its box (``attribute.json`` holds mmdetection3d's attribute names).
+Loading the result with the nuScenes adapter must reproduce the info adapter's frame.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 
 from labelfactory.data.checks import read_image_size
 from labelfactory.data.nuscenes import NUSCENES_CAMERAS
+from labelfactory.data.nuscenes_info import MMDET3D_ATTRIBUTES, NuScenesInfoAdapter
 from labelfactory.geometry.rotations import matrix_to_quaternion
 from labelfactory.geometry.boxes import rotation_z
 
@@ -109,6 +111,8 @@ def build_tables(info_dir: Path, root: Path, version: str = "v1.0-mini", dt: flo
                 "prev": sample_tokens[k] if k >= 0 else "", "next": sample_tokens[k + 2] if k <= 0 else ""}
                for k, s in zip((-1, 0, 1), sample_tokens)]
     annotations, instances, categories = [], [], {}
+    info_gt = NuScenesInfoAdapter(info_dir).load(entry["token"]).gt
+    attribute_of = {int(i.rsplit(":", 1)[1]): a for i, a in zip(info_gt.ids, info_gt.attributes) if a}
     R_lg = lidar2global[:3, :3]
     for i, inst in enumerate(entry["instances"]):
         x, y, z, l, w, h, yaw = inst["bbox_3d"]
@@ -125,7 +129,7 @@ def build_tables(info_dir: Path, root: Path, version: str = "v1.0-mini", dt: flo
         for j, k in enumerate(steps):
             annotations.append({
                 "token": ann_tokens[j], "sample_token": sample_tokens[k + 1], "instance_token": token("inst", i),
-                "visibility_token": "4", "attribute_tokens": [],
+                "visibility_token": "4", "attribute_tokens": [token("attribute", attribute_of[i])] if i in attribute_of else [],
                 "translation": (centre + k * dt * v_global).tolist(), "size": [w, l, h], "rotation": quat.tolist(),
                 "prev": ann_tokens[j - 1] if j > 0 else "", "next": ann_tokens[j + 1] if j + 1 < len(steps) else "",
                 "num_lidar_pts": int(inst["num_lidar_pts"]), "num_radar_pts": int(inst["num_radar_pts"]),
@@ -147,7 +151,7 @@ def build_tables(info_dir: Path, root: Path, version: str = "v1.0-mini", dt: flo
         "sample_annotation": annotations,
         "instance": instances,
         "category": list(categories.values()),
-        "attribute": [],
+        "attribute": [{"token": token("attribute", a), "name": a, "description": ""} for a in MMDET3D_ATTRIBUTES[:-1]],
         "visibility": [{"token": str(k), "level": lvl, "description": ""}
                        for k, lvl in enumerate(("v0-40", "v40-60", "v60-80", "v80-100"), start=1)],
         "log": [{"token": log_tok, "logfile": pkl.stem, "vehicle": "n015", "date_captured": "2018-07-24",

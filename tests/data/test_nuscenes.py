@@ -56,6 +56,7 @@ def test_matches_info_adapter(adapter, nuscenes_tables, info_frame):
     assert list(frame.gt.classes) == list(info_frame.gt.classes)
     np.testing.assert_array_equal(frame.gt.num_points, info_frame.gt.num_points)
     np.testing.assert_allclose(frame.gt.velocity, info_frame.gt.velocity, atol=1e-4)  # NaN where NaN
+    assert list(frame.gt.attributes) == list(info_frame.gt.attributes) and sum(a != "" for a in frame.gt.attributes) > 40
     assert all(len(i) == 32 for i in frame.gt.ids)  # annotation tokens
     np.testing.assert_allclose(frame.lidar2ego, info_frame.lidar2ego, atol=1e-6)
     np.testing.assert_allclose(frame.ego2global, info_frame.ego2global, atol=1e-4)
@@ -196,6 +197,27 @@ def test_bad_intrinsics_and_dangling_tokens(nuscenes_tables_copy):
         NuScenesAdapter(t.root).load(t.samples[1])
     _edit_table(t, "ego_pose", lambda recs: recs.pop(0))
     with pytest.raises(DataError, match="missing record or field"):
+        NuScenesAdapter(t.root).load(t.samples[1])
+
+
+def test_attribute_rules_are_the_devkits(nuscenes_tables_copy):
+    """One attribute token: its name; none: ''; more than one: an error as in the devkit's load_gt;
+    a token missing from attribute.json (or no attribute.json): an error naming it."""
+    t = nuscenes_tables_copy
+    frame = NuScenesAdapter(t.root).load(t.samples[1])
+    anns = {a["token"]: a for a in read_table(t.table_dir, "sample_annotation")}
+    names = {a["token"]: a["name"] for a in read_table(t.table_dir, "attribute")}
+    expected = [names[anns[i]["attribute_tokens"][0]] if anns[i]["attribute_tokens"] else "" for i in frame.gt.ids]
+    assert list(frame.gt.attributes) == expected and "" in expected and "vehicle.moving" in expected
+    own = frame.gt.ids[[k for k, a in enumerate(expected) if a][0]]
+    def two(recs):
+        next(r for r in recs if r["token"] == own)["attribute_tokens"].append(next(iter(names)))
+    _edit_table(t, "sample_annotation", two)
+    with pytest.raises(DataError, match="2 attribute tokens"):
+        NuScenesAdapter(t.root).load(t.samples[1])
+    _edit_table(t, "sample_annotation", lambda recs: next(r for r in recs if r["token"] == own)["attribute_tokens"].pop())
+    (t.table_dir / "attribute.json").unlink()
+    with pytest.raises(DataError, match="not in attribute.json"):
         NuScenesAdapter(t.root).load(t.samples[1])
 
 

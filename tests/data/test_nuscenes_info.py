@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import pickle
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -194,3 +196,43 @@ def test_info_file_choice(info_copy):
     (info_copy / "other.pkl").write_bytes(b"not a pickle")
     with pytest.raises(DataError, match="unreadable"):
         NuScenesInfoAdapter(info_copy, info_file="other.pkl")
+
+
+def test_attributes_come_from_the_camera_instances(frame, raw_entry):
+    """mmdetection3d's v2 infos put ``attr_label`` on the camera instances only: every box seen by a
+    camera gets it (the real frame: all 68 boxes of a detection class), barriers and cones ''
+    (mmdetection3d's 'None'), as the devkit's GT of the same annotations."""
+    assert all("attr_label" not in i for i in raw_entry["instances"])
+    pairs = Counter(zip(frame.gt.classes.tolist(), frame.gt.attributes.tolist()))
+    assert pairs == {
+        ("pedestrian", "pedestrian.moving"): 23, ("pedestrian", "pedestrian.standing"): 7, ("barrier", ""): 22,
+        ("traffic_cone", ""): 3, ("car", "vehicle.stopped"): 4, ("car", "vehicle.moving"): 4,
+        ("bicycle", "cycle.with_rider"): 1, ("truck", "vehicle.parked"): 1, ("truck", "vehicle.moving"): 1,
+        ("bus", "vehicle.moving"): 1, ("construction_vehicle", "vehicle.stopped"): 1,
+    }
+
+
+def test_attributes_of_an_info_without_camera_labels(info_copy, caplog):
+    """An instance's own ``attr_label`` is used; an info with none anywhere gives '' and says so once."""
+    def strip(info):
+        for insts in info["data_list"][0]["cam_instances"].values():
+            for c in insts:
+                del c["attr_label"]
+    _rewrite_info(info_copy, strip)
+    with caplog.at_level(logging.WARNING, logger="labelfactory.data.nuscenes_info"):
+        adapter = NuScenesInfoAdapter(info_copy)
+        assert set(adapter.load(TOKEN).gt.attributes) == {""}
+        adapter.load(TOKEN)
+    assert sum("no attr_label" in r.getMessage() for r in caplog.records) == 1
+    _rewrite_info(info_copy, lambda info: info["data_list"][0]["instances"][0].update(attr_label=3))
+    attrs = NuScenesInfoAdapter(info_copy).load(TOKEN).gt.attributes
+    assert attrs[0] == "pedestrian.standing" and set(attrs[1:]) == {""}
+
+
+def test_conflicting_or_unknown_attr_label(info_copy):
+    _rewrite_info(info_copy, lambda info: info["data_list"][0]["instances"][0].update(attr_label=5))
+    with pytest.raises(DataError, match=r"GT boxes \[0\] get different attributes"):
+        NuScenesInfoAdapter(info_copy).load(TOKEN)
+    _rewrite_info(info_copy, lambda info: info["data_list"][0]["instances"][0].update(attr_label=42))
+    with pytest.raises(DataError, match="attr_label 42"):
+        NuScenesInfoAdapter(info_copy).load(TOKEN)

@@ -373,3 +373,6 @@ def test_nuscenes_adapter_reads_the_dataset(dataset, tables):
     known = np.isfinite(speeds)
     assert np.all(speeds[known & (names == "vehicle.parked")] < 1e-6)
     assert np.all(speeds[known & np.isin(names, ["vehicle.moving", "pedestrian.moving"])] > 0.3)
+    # the frames carry the generator's attributes ('' for barriers and cones, as the devkit reads them)
+    attrs = np.concatenate([f.gt.attributes for f in frames])
+    assert attrs.tolist() == [n or "" for n in names] and len(set(attrs)) >= 5
