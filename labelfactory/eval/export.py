@@ -6,12 +6,24 @@ nuScenes submission (what ``nuscenes-devkit``'s ``DetectionEval`` reads)::
     {"meta": {"use_camera": false, "use_lidar": true, ...},
      "results": {sample_token: [{"sample_token", "translation": [x, y, z],   # global, box centre
                                  "size": [w, l, h], "rotation": [w, x, y, z], # global quaternion
-                                 "velocity": [vx, vy],                       # global, m/s
+                                 "velocity": [vx, vy],                       # global, m/s; NaN: unknown
                                  "detection_name", "detection_score", "attribute_name"}, ...]}}
 
 Boxes go lidar -> ego -> global exactly as OpenPCDet's exporter (``Box.rotate`` then
 ``translate`` with ``calibrated_sensor`` and ``ego_pose``; velocities are rotated too). Every
 evaluated sample must appear (possibly with an empty list), at most 500 boxes each.
+
+Unknown velocity is written as ``[NaN, NaN]``, never ``[0, 0]``. The format has no "unknown", and
+of the values it can hold NaN is the least wrong: the devkit reads the file with Python's
+:mod:`json` (which accepts ``NaN``), ``EvalBox`` checks translation, size and rotation for NaN but
+not velocity, ``velocity_l2`` of such a match is NaN and the NaN-aware ``cummean`` leaves it out of
+the AVE (AVE = 1 for a class none of whose matches has a velocity); ``[0, 0]`` would be scored as
+a real "standing still" estimate, an AVE equal to the GT speed. ``labelfactory eval`` scores the
+same NaN. The file is thus not strict JSON (a JavaScript parser rejects ``NaN``).
+
+Attributes (:func:`default_attributes`): from the global speed as CenterPoint's and OpenPCDet's
+nuScenes exports do without an attribute head; a box of unknown speed gets its class's most
+frequent attribute (:data:`FALLBACK_ATTRIBUTE`), not the stationary branch.
 """
 
 from __future__ import annotations
@@ -75,8 +87,9 @@ class FrameDetections:
 
     ``boxes`` (N, 7) labelfactory convention ``(x, y, z, l, w, h, yaw)``; ``names`` (N,)
     detection classes; ``scores`` (N,); ``lidar2ego`` / ``ego2global`` (4, 4) rigid transforms;
-    ``velocity`` (N, 2) m/s in the LiDAR frame or None (exported as 0: the devkit needs a
-    2-vector); ``attributes`` (N,) or None (OpenPCDet's heuristic, :func:`default_attributes`).
+    ``velocity`` (N, 2) m/s in the LiDAR frame, a row of NaN (or None: every row) where unknown
+    (exported as NaN, see the module docstring); ``attributes`` (N,) or None (from the speed,
+    :func:`default_attributes`).
     """
 
     sample_token: str
@@ -94,14 +107,18 @@ class FrameDetections:
         n = boxes.shape[0]
         names = np.asarray(self.names, dtype=str).reshape(-1)
         scores = np.asarray(self.scores, dtype=np.float64).reshape(-1)
-        vel = np.zeros((n, 2)) if self.velocity is None else np.asarray(self.velocity, dtype=np.float64).reshape(-1, 2)
+        vel = np.full((n, 2), np.nan) if self.velocity is None else np.asarray(self.velocity, np.float64).reshape(-1, 2)
         if names.shape[0] != n or scores.shape[0] != n or vel.shape[0] != n:
             raise DataError(f"{n} boxes but {names.shape[0]} names, {scores.shape[0]} scores, {vel.shape[0]} velocities",
                             where=where, fix="give one name, score and velocity per box")
-        for what, arr in (("boxes", boxes), ("scores", scores), ("velocity", vel)):
+        for what, arr in (("boxes", boxes), ("scores", scores)):
             if not np.all(np.isfinite(arr)):
-                raise DataError(f"{what} must be finite (the submission format has no NaN)", where=where,
-                                fix="drop or repair the boxes, or pass velocity=None for unknown velocities")
+                raise DataError(f"{what} must be finite (the devkit refuses NaN there)", where=where,
+                                fix="drop or repair the boxes")
+        unknown = np.isnan(vel).all(axis=1)
+        if not np.all(np.isfinite(vel[~unknown])):
+            raise DataError("a velocity must be finite, or NaN in both components for unknown", where=where,
+                            fix="repair the velocities, or set both components to NaN where the velocity is unknown")
         unknown = sorted(set(names.tolist()) - set(CLASSES))
         if unknown:
             raise DataError(f"unknown detection classes {unknown}", where=where, fix=f"use one of {', '.join(CLASSES)}")
@@ -130,13 +147,13 @@ def lidar_to_global(
     boxes: np.ndarray, velocity: np.ndarray | None, lidar2ego: np.ndarray, ego2global: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """LiDAR boxes ``(N, 7)`` -> global ``translation (N, 3)``, ``size (N, 3)`` as (w, l, h),
-    ``rotation (N, 4)`` quaternions (w, x, y, z) and ``velocity (N, 2)`` (None -> zeros)."""
+    ``rotation (N, 4)`` quaternions (w, x, y, z) and ``velocity (N, 2)`` (None or NaN rows: NaN, unknown)."""
     b = as_boxes(boxes)
     t = np.asarray(ego2global, dtype=np.float64) @ np.asarray(lidar2ego, dtype=np.float64)
     rot = t[:3, :3]
     translation = b[:, :3] @ rot.T + t[:3, 3]
     rotation = matrix_to_quaternion(rot[None] @ rotation_z(b[:, 6]))
-    vel = np.zeros((b.shape[0], 2)) if velocity is None else np.asarray(velocity, dtype=np.float64).reshape(-1, 2)
+    vel = np.full((b.shape[0], 2), np.nan) if velocity is None else np.asarray(velocity, dtype=np.float64).reshape(-1, 2)
     vel_global = (np.concatenate([vel, np.zeros((vel.shape[0], 1))], axis=1) @ rot.T)[:, :2]
     return translation, b[:, [4, 3, 5]], rotation, vel_global
 
@@ -168,20 +185,22 @@ def global_to_lidar(
 
 
 def default_attributes(names: Sequence[str] | np.ndarray, velocity_global: np.ndarray) -> np.ndarray:
-    """OpenPCDet's attribute heuristic (affects only mAAE), ``(N,) str``.
+    """Attributes from the global speed (CenterPoint's / OpenPCDet's nuScenes export; affects only
+    mAAE), ``(N,) str``; ``velocity_global`` (N, 2) m/s, NaN rows unknown.
 
-    Faster than :data:`MOVING_SPEED`: vehicles 'vehicle.moving', cycles 'cycle.with_rider';
-    otherwise pedestrians 'pedestrian.standing', buses 'vehicle.stopped'; everything else the
-    class's :data:`FALLBACK_ATTRIBUTE`.
+    Faster than :data:`MOVING_SPEED`: vehicles 'vehicle.moving', cycles 'cycle.with_rider'; not
+    faster: pedestrians 'pedestrian.standing', buses 'vehicle.stopped'; everything else, and every
+    box of unknown speed, the class's :data:`FALLBACK_ATTRIBUTE`.
     """
     names = np.asarray(names, dtype=str).reshape(-1)
     v = np.asarray(velocity_global, dtype=np.float64).reshape(-1, 2)
-    moving = np.sqrt(v[:, 0] ** 2 + v[:, 1] ** 2) > MOVING_SPEED
+    speed = np.sqrt(v[:, 0] ** 2 + v[:, 1] ** 2)
+    moving, still = speed > MOVING_SPEED, speed <= MOVING_SPEED  # both False when the speed is unknown (NaN)
     out = np.array([FALLBACK_ATTRIBUTE[n] for n in names.tolist()], dtype="<U32")
     out[moving & np.isin(names, _VEHICLES)] = "vehicle.moving"
     out[moving & np.isin(names, _CYCLES)] = "cycle.with_rider"
-    out[~moving & (names == "pedestrian")] = "pedestrian.standing"
-    out[~moving & (names == "bus")] = "vehicle.stopped"
+    out[still & (names == "pedestrian")] = "pedestrian.standing"
+    out[still & (names == "bus")] = "vehicle.stopped"
     return out
 
 
@@ -228,11 +247,12 @@ def nuscenes_submission(
 
 
 def write_nuscenes_submission(path: str | Path, frames: Iterable[FrameDetections], **kwargs) -> Path:
-    """Write :func:`nuscenes_submission` as strict JSON (no NaN); returns the path."""
+    """Write :func:`nuscenes_submission` as JSON, unknown velocities as ``NaN`` (see the module
+    docstring); returns the path."""
     path = Path(path)
     payload = nuscenes_submission(frames, **kwargs)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(payload, allow_nan=False))
+    path.write_text(json.dumps(payload))
     return path
 
 

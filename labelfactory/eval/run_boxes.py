@@ -5,13 +5,13 @@
   :func:`~labelfactory.eval.export.lidar_to_global` (the nuScenes-submission exporter's transform:
   centre and box rotation through the full rotation, velocity ``(vx, vy, 0)`` rotated, NaN kept),
   yaw = ``quaternion_yaw`` of the box quaternion, attribute by
-  :func:`~labelfactory.eval.export.default_attributes` from the global speed (unknown speed
-  counts as standing), ``ego_translation`` = centre minus the ego position. These are the numbers
-  the devkit reads from ``labelfactory export --format nuscenes-submission``.
+  :func:`~labelfactory.eval.export.default_attributes` from the global speed (unknown speed: the
+  class's most frequent attribute), ``ego_translation`` = centre minus the ego position. These are
+  the numbers the devkit reads from ``labelfactory export --format nuscenes-submission``.
 * :func:`ingest_gt_boxes`: the ingest frames' GT taken back to the global frame (the exact
   inverse of the adapters' conversion: centre through the pose, the heading of a level box,
-  velocity whose LiDAR-plane part is the stored one), for datasets without nuScenes tables;
-  their float32 storage bounds the agreement with a devkit run to about 1e-6 m.
+  velocity whose LiDAR-plane part is the stored one, the stored attribute), for datasets without
+  nuScenes tables; their float32 storage bounds the agreement with a devkit run to about 1e-6 m.
   :mod:`labelfactory.eval.nuscenes_gt` reads GT from the tables themselves.
 """
 

@@ -129,7 +129,8 @@ def build_tables(info_dir: Path, root: Path, version: str = "v1.0-mini", dt: flo
         for j, k in enumerate(steps):
             annotations.append({
                 "token": ann_tokens[j], "sample_token": sample_tokens[k + 1], "instance_token": token("inst", i),
-                "visibility_token": "4", "attribute_tokens": [token("attribute", attribute_of[i])] if i in attribute_of else [],
+                "visibility_token": "4",
+                "attribute_tokens": [token("attribute", attribute_of[i])] if i in attribute_of else [],
                 "translation": (centre + k * dt * v_global).tolist(), "size": [w, l, h], "rotation": quat.tolist(),
                 "prev": ann_tokens[j - 1] if j > 0 else "", "next": ann_tokens[j + 1] if j + 1 < len(steps) else "",
                 "num_lidar_pts": int(inst["num_lidar_pts"]), "num_radar_pts": int(inst["num_radar_pts"]),

@@ -122,6 +122,41 @@ def test_attribute_heuristic_is_openpcdets():
     ]
 
 
+def test_unknown_speed_gets_the_class_fallback_not_the_stationary_attribute():
+    """NaN speed is not "standing still": a pedestrian / bus of unknown speed gets its class's most
+    frequent attribute (pedestrian.moving, vehicle.moving), not standing / stopped."""
+    names = ["pedestrian", "bus", "car", "bicycle", "pedestrian", "bus"]
+    v = np.array([[np.nan, np.nan]] * 4 + [[0.0, 0.0]] * 2)
+    assert default_attributes(names, v).tolist() == [
+        "pedestrian.moving", "vehicle.moving", "vehicle.parked", "cycle.without_rider", "pedestrian.standing",
+        "vehicle.stopped",
+    ]
+
+
+def test_unknown_velocity_is_written_nan_never_zero(tmp_path):
+    """Rows of unknown velocity (NaN, or velocity=None) are written as [NaN, NaN] (Python's json,
+    the devkit's reader, takes them back as NaN) with the class's fallback attribute; known rows
+    keep their velocity."""
+    rng = np.random.default_rng(3)
+    f = random_frame(rng, "t", 4)
+    vel = f.velocity.copy()
+    vel[[1, 3]] = np.nan
+    names = ["pedestrian", "pedestrian", "car", "bus"]
+    frames = [FrameDetections("t", f.boxes, names, f.scores, f.lidar2ego, f.ego2global, vel),
+              FrameDetections("none", f.boxes, names, f.scores, f.lidar2ego, f.ego2global)]
+    payload = json.loads(write_nuscenes_submission(tmp_path / "r.json", frames).read_text())
+    got = np.array([b["velocity"] for b in payload["results"]["t"]], dtype=np.float64)
+    assert np.isnan(got[[1, 3]]).all() and np.isfinite(got[[0, 2]]).all()
+    _, _, _, expected = lidar_to_global(f.boxes, vel, f.lidar2ego, f.ego2global)
+    np.testing.assert_allclose(got[[0, 2]], expected[[0, 2]], atol=1e-12)
+    assert payload["results"]["t"][3]["attribute_name"] == "vehicle.moving"
+    none = payload["results"]["none"]
+    assert all(np.isnan(b["velocity"]).all() for b in none)
+    assert [b["attribute_name"] for b in none] == ["pedestrian.moving", "pedestrian.moving", "vehicle.parked",
+                                                   "vehicle.moving"]
+    assert np.isnan(read_nuscenes_submission(tmp_path / "r.json").velocity[[1, 3, 4, 5, 6, 7]]).all()
+
+
 def test_submission_refuses_what_the_devkit_refuses():
     rng = np.random.default_rng(2)
     big = random_frame(rng, "big", 501)
@@ -133,7 +168,13 @@ def test_submission_refuses_what_the_devkit_refuses():
     with pytest.raises(DataError, match="given twice"):
         nuscenes_submission([f, f])
     with pytest.raises(DataError, match="finite"):
-        FrameDetections("nan", f.boxes, f.names, f.scores, f.lidar2ego, f.ego2global, np.full((3, 2), np.nan))
+        FrameDetections("nan", f.boxes, f.names, np.full(3, np.nan), f.lidar2ego, f.ego2global)
+    half = np.zeros((3, 2))
+    half[0, 0] = np.nan
+    with pytest.raises(DataError, match="NaN in both components"):
+        FrameDetections("half", f.boxes, f.names, f.scores, f.lidar2ego, f.ego2global, half)
+    with pytest.raises(DataError, match="NaN in both components"):
+        FrameDetections("inf", f.boxes, f.names, f.scores, f.lidar2ego, f.ego2global, np.full((3, 2), np.inf))
     with pytest.raises(DataError, match="rigid"):
         FrameDetections("skew", f.boxes, f.names, f.scores, np.diag([2.0, 1, 1, 1]), f.ego2global)
 

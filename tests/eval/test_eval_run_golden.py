@@ -130,3 +130,19 @@ def test_ingest_gt_back_in_the_global_frame_is_the_tables_gt(golden_run):
     assert known.any() and (np.isnan(ours.velocity[~known])).all()
     np.testing.assert_allclose(ours.velocity[known], tables.velocity[rows][known], rtol=0, atol=1e-4)
     assert (ours.num_pts == tables.num_pts[rows]).all()
+    assert (ours.attribute == tables.attribute[rows]).all() and len(set(ours.attribute)) >= 4
+
+
+def test_ingest_gt_scores_the_attribute_error_as_the_tables(golden_run):
+    """Without tables, GT attributes come from the ingest rows: the AAE is measured (not 1 by
+    construction) and equals the tables' (the devkit's) per class."""
+    from labelfactory.eval.run import eval_tables
+    from labelfactory.store.run import RunStore
+
+    cfg, golden = golden_run
+    store = RunStore(cfg.run.dir)
+    frames, pred = store.read_table("ingest"), store.read_table(golden["stage"])
+    ours, tables = eval_tables(frames, pred), eval_tables(frames, pred, dataset=cfg.dataset)
+    assert 0 < ours.tp_errors["attr_err"] < 1
+    for c, errs in tables.label_tp_errors.items():
+        _close(ours.label_tp_errors[c]["attr_err"], errs["attr_err"], f"attr_err {c}")

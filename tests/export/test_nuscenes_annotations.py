@@ -1,4 +1,4 @@
-"""nuscenes-annotations: the three tables next to copies of the others read back with the nuScenes adapter."""
+"""nuscenes-annotations: the four tables next to copies of the others read back with the nuScenes adapter."""
 
 from __future__ import annotations
 
@@ -9,13 +9,14 @@ import numpy as np
 
 from labelfactory.classes import CLASSES
 from labelfactory.data.nuscenes import NUSCENES_CATEGORIES, REQUIRED_TABLES, NuScenesAdapter
+from labelfactory.eval.export import default_attributes, lidar_to_global
 from labelfactory.export.nuscenes_annotations import EXPORT_CATEGORIES, write
 from labelfactory.export.pool import points_in
 
 from .conftest import same_yaw
 
 VERSION = "v1.0-synthetic"
-EXPORTED = ("sample_annotation", "instance", "category")
+EXPORTED = ("sample_annotation", "instance", "category", "attribute")
 
 
 def test_every_class_has_a_category_that_maps_back():
@@ -41,6 +42,7 @@ def test_round_trip_through_the_nuscenes_adapter(pool, tiny_dataset, tmp_path):
             (root / sub).symlink_to(tiny_dataset / sub)
 
     adapter = NuScenesAdapter(root, VERSION)
+    attrs = []
     assert adapter.list_frames() == [f.frame_id for f in pool.frames]
     for frame, b in pool:
         back = adapter.load(frame.frame_id)
@@ -50,6 +52,13 @@ def test_round_trip_through_the_nuscenes_adapter(pool, tiny_dataset, tmp_path):
         assert same_yaw(back.gt.boxes[:, 6], b.boxes[:, 6])
         np.testing.assert_array_equal(back.gt.num_points, points_in(frame, b))
         assert np.isnan(back.gt.velocity).all()  # no tracks: velocity unknown, never 0
+        attrs.extend(zip(back.gt.classes, back.gt.attributes))
+    # attributes from the pool's speed (the unknown ones: the class's most frequent), none for cones and barriers
+    _, _, _, vel = lidar_to_global(b.boxes, b.velocity, frame.lidar2ego, frame.ego2global)
+    expected = [("" if c in ("traffic_cone", "barrier") else a)
+                for c, a in zip(b.classes, default_attributes(b.classes, vel))]
+    assert [a for _, a in attrs[-len(b):]] == expected
+    assert {a for c, a in attrs if c in ("traffic_cone", "barrier")} <= {""} and {a for _, a in attrs} - {""}
     anns = json.loads((tables / "sample_annotation.json").read_text())
     assert len({a["token"] for a in anns}) == pool.num_rows
 
