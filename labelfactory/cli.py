@@ -39,6 +39,9 @@ SetOpt = Annotated[Optional[list[str]], typer.Option("--set", "-s", help="overri
 WorkersOpt = Annotated[Optional[int], typer.Option("--workers", "-w", help="local dask workers (1 = serial)")]
 SchedulerOpt = Annotated[Optional[str], typer.Option("--scheduler", envvar="DASK_SCHEDULER_ADDRESS", help="existing dask scheduler, tcp://HOST:PORT")]
 OnErrorOpt = Annotated[Optional[str], typer.Option("--on-error", help="fail (default) or skip: record failing frames and continue")]
+AllowStaleOpt = Annotated[bool, typer.Option(
+    "--allow-stale", help="read stages that are not fresh for this config (made with another config, stage version or "
+    "input) with a warning line per stage; without it such a read is refused with the command that brings them up to date")]
 
 
 def handle_errors(fn):
@@ -282,12 +285,13 @@ def report_proposals(
     set_: SetOpt = None,
     stage: Annotated[str, typer.Option("--stage", help=f"stage to score: {_BOX_STAGES}")] = "gbs",
     out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/STAGE)")] = None,
+    allow_stale: AllowStaleOpt = False,
 ):
     """Precision, recall, AP (centre distance and 3D IoU), errors and AR of proposals vs full GT."""
     from labelfactory.report.run import report_stage
 
     cfg = _load(config, set_)
-    paths = report_stage(cfg, stage, out)
+    paths = report_stage(cfg, stage, out, allow_stale=allow_stale)
     console.print(f"report: {paths['markdown']}")
 
 
@@ -297,11 +301,12 @@ def report_heldout(
     config: ConfigOpt = None,
     set_: SetOpt = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/heldout)")] = None,
+    allow_stale: AllowStaleOpt = False,
 ):
     """On held-out scenes, unseen classes: AP / recall of the GBS proposals, the fused pool and the student."""
     from labelfactory.report.heldout import heldout_table
 
-    typer.echo(heldout_table(_load(config, set_), out))
+    typer.echo(heldout_table(_load(config, set_), out, allow_stale))
 
 
 @report_app.command("pool")
@@ -310,12 +315,13 @@ def report_pool(
     config: ConfigOpt = None,
     set_: SetOpt = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/pool)")] = None,
+    allow_stale: AllowStaleOpt = False,
 ):
     """Unseen-class pool quality on held-out scenes: GBS only, local only, global only, fused."""
     from labelfactory.report.pool import pool_report
 
     cfg = _load(config, set_)
-    markdown, _ = pool_report(cfg, out)
+    markdown, _ = pool_report(cfg, out, allow_stale)
     typer.echo(markdown)
 
 
@@ -345,6 +351,7 @@ def eval_cmd(
     set_: SetOpt = None,
     stage: Annotated[str, typer.Option("--stage", help=f"stage whose boxes are scored: {_BOX_STAGES}")] = "fuse",
     out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/eval_STAGE)")] = None,
+    allow_stale: AllowStaleOpt = False,
 ):
     """nuScenes mAP / NDS (devkit-exact), AP on seen and unseen classes, per-class table."""
     from labelfactory.eval.run import eval_stage
@@ -352,7 +359,7 @@ def eval_cmd(
 
     cfg = _load(config, set_)
     check_box_stage(stage)
-    _, paths = eval_stage(cfg, stage, out)
+    _, paths = eval_stage(cfg, stage, out, allow_stale=allow_stale)
     console.print(paths["markdown"].read_text(), highlight=False, markup=False)
 
 
@@ -364,12 +371,13 @@ def export_cmd(
     set_: SetOpt = None,
     stage: Annotated[str, typer.Option("--stage", help="stage whose boxes are exported (fuse, predict, ...)")] = "fuse",
     out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/export/FORMAT)")] = None,
+    allow_stale: AllowStaleOpt = False,
 ):
     """Write the pool (or predictions) in a format other tools read; export.json counts what was left out."""
     from labelfactory.export import export_stage
 
     cfg = _load(config, set_)
-    paths = export_stage(cfg, stage, fmt, out)
+    paths = export_stage(cfg, stage, fmt, out, allow_stale)
     info = json.loads(paths[-1].read_text())
     left = ", ".join(f"{n} {why}" for why, n in info["rows_left_out"].items()) or "none"
     console.print(f"wrote {len(paths)} file(s) to {paths[-1].parent}: {info['rows_written']} of {info['rows']} rows "
@@ -386,6 +394,7 @@ def viz(
     frames: Annotated[int, typer.Option("--frames", help="render the first N frames into one folder")] = 4,
     out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/viz)")] = None,
     cameras: Annotated[bool, typer.Option("--cameras/--no-cameras", help="also render camera PNGs")] = True,
+    allow_stale: AllowStaleOpt = False,
 ):
     """BEV and per-camera PNGs: GT in green, labels coloured by source."""
     from labelfactory.report.run import render_run
@@ -395,7 +404,7 @@ def viz(
         from labelfactory.store.run import RunStore
 
         out = RunStore(cfg.run.dir).viz_dir()
-    paths = render_run(cfg, stage or None, out, frames=frame, count=frames, cameras=cameras)
+    paths = render_run(cfg, stage or None, out, frames=frame, count=frames, cameras=cameras, allow_stale=allow_stale)
     console.print(f"wrote {len(paths)} PNG(s) to {out}")
 
 

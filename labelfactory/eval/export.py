@@ -13,13 +13,9 @@ Boxes go lidar -> ego -> global exactly as OpenPCDet's exporter (``Box.rotate`` 
 ``translate`` with ``calibrated_sensor`` and ``ego_pose``; velocities are rotated too). Every
 evaluated sample must appear (possibly with an empty list), at most 500 boxes each.
 
-Unknown velocity is written as ``[NaN, NaN]``, never ``[0, 0]``. The format has no "unknown", and
-of the values it can hold NaN is the least wrong: the devkit reads the file with Python's
-:mod:`json` (which accepts ``NaN``), ``EvalBox`` checks translation, size and rotation for NaN but
-not velocity, ``velocity_l2`` of such a match is NaN and the NaN-aware ``cummean`` leaves it out of
-the AVE (AVE = 1 for a class none of whose matches has a velocity); ``[0, 0]`` would be scored as
-a real "standing still" estimate, an AVE equal to the GT speed. ``labelfactory eval`` scores the
-same NaN. The file is thus not strict JSON (a JavaScript parser rejects ``NaN``).
+Unknown velocity is written as ``[NaN, NaN]``, never ``[0, 0]`` (which the devkit scores as
+"standing still"); the devkit reads NaN and leaves it out of the AVE, as ``labelfactory eval`` does.
+Why NaN is the least wrong value: :mod:`labelfactory.export.nuscenes_submission`.
 
 Attributes (:func:`default_attributes`): from the global speed as CenterPoint's and OpenPCDet's
 nuScenes exports do without an attribute head; a box of unknown speed gets its class's most

@@ -66,15 +66,20 @@ def _copies_note(copies: int, sources: tuple[str, ...], split) -> str:
 
 
 def eval_stage(config, stage: str, out_dir: Path | None = None, frames: list[str] | None = None,
-               exclude_sources: tuple[str, ...] = ("gt",)) -> tuple[DetectionMetrics, dict[str, Path]]:
+               exclude_sources: tuple[str, ...] = ("gt",), allow_stale: bool = False) -> tuple[DetectionMetrics, dict[str, Path]]:
     """Evaluate ``stage`` of a run; writes ``metrics.json`` and ``metrics.md`` into ``out_dir``.
-    The nuScenes metric knows the nuscenes vocabulary only: another vocabulary is refused."""
+    The nuScenes metric knows the nuscenes vocabulary only: another vocabulary is refused. A stage
+    not fresh for ``config`` is refused unless ``allow_stale`` (then a warning):
+    :func:`~labelfactory.runtime.planner.require_fresh`."""
+    from labelfactory.runtime.planner import require_fresh
+
     vocabulary = config.classes.vocabulary_obj()
     if vocabulary.name != DEFAULT_VOCABULARY:
         raise ConfigError(f"the nuScenes evaluation scores the {DEFAULT_VOCABULARY} vocabulary's classes only; this run "
                           f"uses {vocabulary!r}", where="classes.vocabulary",
                           fix=f"evaluate a run with classes.vocabulary = \"{DEFAULT_VOCABULARY}\" (inspect this run's "
                               "pool with `labelfactory report`)")
+    require_fresh(config, [stage], allow_stale)
     store = RunStore(config.run.dir)
     frames_tbl = store.read_table("ingest")
     pred = store.read_table(stage)

@@ -46,15 +46,16 @@ def export_format(name: str) -> ExportFormat:
     return formats[name]
 
 
-def export_stage(config, stage: str, fmt: str, out_dir: str | Path | None = None) -> list[Path]:
+def export_stage(config, stage: str, fmt: str, out_dir: str | Path | None = None, allow_stale: bool = False) -> list[Path]:
     """Write ``stage`` of the run of ``config`` in format ``fmt`` under ``out_dir`` (default
-    ``<run>/export/<fmt>``); returns the paths written, ``export.json`` last."""
+    ``<run>/export/<fmt>``); returns the paths written, ``export.json`` last. A stage not fresh for
+    ``config`` is refused unless ``allow_stale`` (:func:`~labelfactory.export.pool.load_pool`)."""
     from labelfactory.export.pool import load_pool
     from labelfactory.report.run import check_box_stage
 
     spec = export_format(fmt)
     check_box_stage(stage)
-    pool = load_pool(config, stage)
+    pool = load_pool(config, stage, allow_stale)
     out = Path(out_dir) if out_dir is not None else pool.run_dir / "export" / fmt
     out.mkdir(parents=True, exist_ok=True)
     paths = spec.write(pool, out)

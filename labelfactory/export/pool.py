@@ -60,9 +60,13 @@ class Pool:
         return path
 
 
-def load_pool(config, stage: str) -> Pool:
+def load_pool(config, stage: str, allow_stale: bool = False) -> Pool:
     """The pool of ``stage`` (a ``labels`` or ``proposals`` stage) of the run of ``config``; the
-    store's errors say when the stage (or ingest) has not run."""
+    store's errors say when the stage (or ingest) has not run. A stage not fresh for ``config`` is
+    refused unless ``allow_stale`` (then a warning): :func:`~labelfactory.runtime.planner.require_fresh`."""
+    from labelfactory.runtime.planner import require_fresh
+
+    require_fresh(config, [stage], allow_stale)
     store = RunStore(config.run.dir)
     return pool_of_tables(config, stage, store.root, store.read_table("ingest"), store.read_table(stage))
 

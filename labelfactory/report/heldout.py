@@ -33,13 +33,17 @@ def _fmt(x) -> str:
     return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f}"
 
 
-def heldout_table(config, out_dir: Path | None = None) -> str:
-    """The Markdown table (plus its header lines); also written to ``RUN/reports/heldout.md``."""
+def heldout_table(config, out_dir: Path | None = None, allow_stale: bool = False) -> str:
+    """The Markdown table (plus its header lines); also written to ``RUN/reports/heldout.md``. The
+    stages it reads must be fresh for ``config`` unless ``allow_stale`` (then a warning):
+    :func:`~labelfactory.runtime.planner.require_fresh`."""
     from labelfactory.eval.run import eval_tables
     from labelfactory.report.pool import held_out_frames
     from labelfactory.report import proposal_report
+    from labelfactory.runtime.planner import require_fresh
 
     store = RunStore(config.run.dir)
+    require_fresh(config, ["ingest", *(stage for stage, _ in ROWS if store.has_output(stage))], allow_stale)
     frames_tbl = store.read_table("ingest")
     frames = held_out_frames(frames_tbl, config.holdout)
     split = config.classes.split_obj()

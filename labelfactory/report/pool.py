@@ -255,10 +255,16 @@ def _class_rows(per_class: dict, split: Split, with_group: bool) -> list[str]:
     return out
 
 
-def pool_report(config, out_dir: Path | None = None) -> tuple[str, dict]:
+def pool_report(config, out_dir: Path | None = None, allow_stale: bool = False) -> tuple[str, dict]:
     """The pool report of ``config``'s run on its held-out frames: (Markdown, JSON-ready dict);
-    also written to ``out_dir`` (default ``<run>/reports/pool``) as ``pool.md`` / ``pool.json``."""
+    also written to ``out_dir`` (default ``<run>/reports/pool``) as ``pool.md`` / ``pool.json``.
+    The stages it reads must be fresh for ``config`` unless ``allow_stale`` (then a warning):
+    :func:`~labelfactory.runtime.planner.require_fresh`."""
+    from labelfactory.runtime.planner import require_fresh
+
     run_dir = Path(config.run.dir)
+    require_fresh(config, ["gbs", "refine", "fuse", *(["track"] if RunStore(run_dir).has_output("track") else [])],
+                  allow_stale)
     split = config.classes.split_obj()
     frames_tbl = _read(run_dir, "ingest")
     frames = held_out_frames(frames_tbl, config.holdout)

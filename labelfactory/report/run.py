@@ -79,12 +79,16 @@ def pseudo_labels_only(labels: pa.Table, gt: pa.Table, split) -> tuple[pa.Table,
 
 
 def report_stage(config, stage: str, out_dir: Path | None = None, title: str | None = None,
-                 frames: list[str] | None = None, embed_frames: int = 2) -> dict[str, Path]:
-    """Proposal-quality report of ``stage`` (gbs, discovery, fuse, refine, ...) against full GT."""
+                 frames: list[str] | None = None, embed_frames: int = 2, allow_stale: bool = False) -> dict[str, Path]:
+    """Proposal-quality report of ``stage`` (gbs, discovery, fuse, refine, ...) against full GT.
+    Refuses a stage not fresh for ``config`` unless ``allow_stale`` (then warns):
+    :func:`~labelfactory.runtime.planner.require_fresh`."""
     from labelfactory.report import print_report, proposal_report, write_report
+    from labelfactory.runtime.planner import require_fresh
     from labelfactory.viz import render_frame
 
     check_box_stage(stage)
+    require_fresh(config, [stage], allow_stale)
     run_dir = Path(config.run.dir)
     frames_tbl = _stage_table(run_dir, "ingest")
     split = config.classes.split_obj()
@@ -114,12 +118,15 @@ def report_stage(config, stage: str, out_dir: Path | None = None, title: str | N
 
 
 def render_run(config, stage: str | None, out_dir: Path, frames: list[str] | None = None, count: int = 4,
-               cameras: bool = True) -> list[Path]:
-    """BEV + camera PNGs of some frames of a run, labels from ``stage`` (None: GT only)."""
+               cameras: bool = True, allow_stale: bool = False) -> list[Path]:
+    """BEV + camera PNGs of some frames of a run, labels from ``stage`` (None: GT only); stale
+    stages as in :func:`report_stage`."""
+    from labelfactory.runtime.planner import require_fresh
     from labelfactory.viz import render_frames
 
     if stage:
         check_box_stage(stage)
+    require_fresh(config, [stage or "ingest"], allow_stale)
     run_dir = Path(config.run.dir)
     frames_tbl = _stage_table(run_dir, "ingest")
     labels = _stage_table(run_dir, stage) if stage else None

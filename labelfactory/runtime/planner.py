@@ -7,19 +7,24 @@ fingerprint of an upstream sharded stage is the sha256 of the one shard covering
 groups); of a fit stage its artifact hash; of the dataset the adapter's per-frame fingerprints.
 One planner per stage kind (:data:`PLANNERS`); the runner calls :meth:`Planner.plan_stage` and
 never looks at stage names.
+
+Readers (report, eval, viz, export) ask :func:`require_fresh` whether the stages they read are
+fresh for the config they were given: the same plans, with the source stage judged by its records
+(:meth:`Planner.plan_source_as_recorded`) so that no reader opens the dataset.
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 import pyarrow.parquet as pq
 
 from labelfactory.config import canonical_hash, stage_config_hash
 from labelfactory.data.checks import fingerprint_mode
-from labelfactory.errors import LabelFactoryError
+from labelfactory.errors import LabelFactoryError, StageError
 from labelfactory.runtime.dag import Dag
 from labelfactory.runtime.stage import Stage
 from labelfactory.store.manifest import ShardKey
@@ -41,6 +46,48 @@ class ShardPlan:
 
 
 Plans = dict[str, list[ShardPlan]]
+#: A consequence, not a cause: the task waits on an upstream stage that is itself stale.
+WAITING = "upstream not ready"
+NOT_RUN = "not run"
+
+
+@dataclass(frozen=True)
+class Staleness:
+    """Why stored output of ``stage`` is not what the current config would make: ``reason`` (a
+    planner reason, e.g. ``config changed``, ``stage version changed``, ``inputs changed``,
+    ``file changed on disk``, or :data:`NOT_RUN`), for ``tasks`` of the stage's ``total`` tasks
+    (shards, or its artifact); ``made_with``: the config hashes (for ``stage version changed``:
+    the versions) their records carry; ``current``: this config's hash (or the code's version)."""
+
+    stage: str
+    reason: str
+    tasks: int
+    total: int
+    made_with: tuple[str, ...] = ()
+    current: str = ""
+    unit: str = "shard"
+
+    def _made(self) -> str:
+        return ", ".join(h[:8] for h in self.made_with) or "?"
+
+    def describe(self) -> str:
+        if self.reason == NOT_RUN:
+            return f"stage {self.stage} has not run"
+        what = f"{self.tasks} of {self.total} {self.stage} {self.unit}(s)" if self.unit == "shard" else f"the {self.stage} {self.unit}"
+        if self.reason == "config changed":
+            return f"{what} made with config {self._made()}, the current config is {self.current[:8]}"
+        if self.reason == "stage version changed":
+            return f"{what} made by stage version {self._made()}, the code is version {self.current}"
+        if self.reason == "inputs changed":
+            return f"{what} computed from other upstream output than the run holds now (inputs changed)"
+        return f"{what}: {self.reason}"
+
+    def warning(self) -> str:
+        """The line a reader prints when told to read it anyway."""
+        if self.reason == "config changed":
+            return (f"reading {self.stage} {self.unit}s made with config {self._made()}, the current config is "
+                    f"{self.current[:8]}")
+        return f"reading {self.stage}, which is not fresh for this config: {self.describe()}"
 
 
 class Planner:
@@ -134,6 +181,60 @@ class Planner:
         key = ShardKey(stage.version, self.config_hash(stage), inputs)
         fresh, reason = self.store.artifact_is_fresh(stage.name, key)
         return [ShardPlan(ARTIFACT, [], key, fresh, reason)]
+
+    # ------------------------------------------------------------------ reading
+    def plan_source_as_recorded(self, stage: Stage) -> list[ShardPlan]:
+        """The source stage's recorded shards, each checked against this config's key with its
+        recorded dataset fingerprint (so the dataset is never opened), plus its failed shards."""
+        cfg_hash = self.config_hash(stage)
+        out = []
+        recs = self.store.records(stage.name)
+        for name, rec in sorted(recs.items()):
+            key = ShardKey(stage.version, cfg_hash, dict(rec.key.inputs))
+            fresh, reason = self.store.shard_is_fresh(stage.name, name, key, rec.frames)
+            out.append(ShardPlan(name, rec.frames, key, fresh, reason))
+        out += [ShardPlan(f["shard"], [], None, False, "shard failed") for f in self.store.shard_failures(stage.name)
+                if f["shard"] not in recs]
+        return out
+
+    def plan_for_reading(self, names: Iterable[str]) -> Plans:
+        """Plans of ``names`` and every stage they need, as :meth:`plan` but with the source stage
+        :meth:`plan_source_as_recorded`."""
+        needed = {n for name in names for n in self.dag.upstream(name)}
+        plans: Plans = {}
+        for name in self.dag.order:
+            if name in needed:
+                plans[name] = (self.plan_source_as_recorded(self.dag[name]) if name == self.dag.source
+                               else self.plan_stage(name, plans))
+        return plans
+
+    def stale_for_reading(self, names: Iterable[str]) -> list[Staleness]:
+        """What of ``names`` and of the stages they were computed from is not fresh for this
+        config, in DAG order (empty: all fresh). Tasks only waiting on a stale upstream stage are
+        not listed: the upstream stage is."""
+        out: list[Staleness] = []
+        for name, plans in self.plan_for_reading(names).items():
+            stage = self.dag[name]
+            recs = self.store.records(name)
+            if not recs:
+                out.append(Staleness(name, NOT_RUN, len(plans), len(plans)))
+                continue
+            by_reason: dict[str, list[ShardPlan]] = {}
+            for p in plans:
+                if not p.fresh and p.reason != WAITING:
+                    by_reason.setdefault(p.reason, []).append(p)
+            for reason, stale in by_reason.items():
+                made: tuple[str, ...] = ()
+                current = ""
+                if reason == "config changed":
+                    made = tuple(sorted({recs[p.shard].key.config_hash for p in stale if p.shard in recs}))
+                    current = self.config_hash(stage)
+                elif reason == "stage version changed":
+                    made = tuple(sorted({recs[p.shard].key.stage_version for p in stale if p.shard in recs}))
+                    current = stage.version
+                out.append(Staleness(name, reason, len(stale), len(plans), made, current,
+                                     "shard" if stage.sharded else "artifact"))
+        return out
 
     # ------------------------------------------------------------------ shared
     def scenes(self, plans: Plans) -> dict[str, list[str]]:
@@ -235,3 +336,39 @@ PLANNERS: dict[str, Callable[[Planner, Stage, Plans], list[ShardPlan]]] = {
     "scene": Planner.plan_scene,
     "fit": Planner.plan_fit,
 }
+
+
+def require_fresh(config, stages: Iterable[str], allow_stale: bool = False) -> list[Staleness]:
+    """Check that ``stages`` of the run of ``config`` (and everything they were computed from) are
+    fresh for ``config`` before a reader reads them. A stage with no output at all, or with shards
+    of several configs (:meth:`RunStore.refuse_mixed`), is a :class:`StageError` naming it.
+    Otherwise stale output is a :class:`StageError` naming each stale stage, why, and the fix
+    (``labelfactory run -c <config> --until <stage>``) — or, with ``allow_stale``, one ``warning:``
+    line per stale stage on stderr. Returns what is stale."""
+    from labelfactory.stages import all_stages
+
+    stages = list(stages)
+    dag = Dag(all_stages().values())
+    store = RunStore(config.run.dir)
+    dag.check(stages)
+    for name in stages:
+        if not store.records(name):
+            raise StageError(f"stage {name} has no output in this run", where=store.stage_dir(name),
+                             fix=f"run it first: labelfactory run -c <config> --until {name}")
+        store.refuse_mixed(name)
+    stale = Planner(config, dag, store).stale_for_reading(stages)
+    if not stale:
+        return stale
+    if allow_stale:
+        for s in stale:
+            print(f"warning: {s.warning()}", file=sys.stderr, flush=True)
+        return stale
+    causes = {s.stage for s in stale}
+    until = [n for n in dag.order if n in stages and causes & set(dag.upstream(n))][-1]
+    reading = [n for n in dag.order if n in stages]
+    what = f"stage {reading[0]} is" if len(reading) == 1 else f"stages {', '.join(reading)} are"
+    raise StageError(f"{what} not fresh for this config: {'; '.join(s.describe() for s in stale)}",
+                     where=store.stage_dir(stale[0].stage),
+                     fix=f"bring it up to date: labelfactory run -c <config> --until {until} (or pass --allow-stale "
+                         "to read it anyway, with a warning)")
+

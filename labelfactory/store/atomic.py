@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import re
+import shutil
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
@@ -20,6 +22,22 @@ def temp_name(final: str | Path) -> Path:
     """A fresh temp path next to ``final`` (hidden from Parquet readers: it starts with ``.``)."""
     final = Path(final)
     return final.with_name(f".{final.name}.tmp-{uuid.uuid4().hex[:8]}")
+
+
+def out_of_space(exc: BaseException) -> bool:
+    """Is ``exc`` a full disk or an exhausted quota (``ENOSPC`` / ``EDQUOT``)?"""
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def free_bytes(path: str | Path) -> int:
+    """Free bytes on the device of ``path`` (or of its nearest existing parent); 0 when unknown."""
+    path = Path(path)
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    try:
+        return shutil.disk_usage(path).free
+    except OSError:
+        return 0
 
 
 def fsync_dir(path: Path) -> None:

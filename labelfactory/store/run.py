@@ -29,7 +29,6 @@ temp names ``.<name>.tmp-<8 hex>`` (see :mod:`labelfactory.store.atomic`).
 from __future__ import annotations
 
 import datetime as dt
-import errno
 import fcntl
 import json
 import os
@@ -45,7 +44,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from labelfactory.errors import ConfigError, SchemaError, StageError
-from labelfactory.store.atomic import TEMP_PATTERN, atomic_path, file_sha256, fsync_dir, temp_name, write_bytes_atomic
+from labelfactory.store.atomic import (TEMP_PATTERN, atomic_path, file_sha256, free_bytes, fsync_dir, out_of_space, temp_name,
+                                       write_bytes_atomic)
 from labelfactory.store.manifest import MANIFEST_DIR, ShardKey, ShardRecord, read_record, read_records, write_record, write_summary
 from labelfactory.store.shards import SHARD_PREFIX, SHARD_SUFFIX, footer_rows, read_shard, shard_filename, write_shard
 
@@ -94,8 +94,9 @@ def _storage_errors(where: Path) -> Iterator[None]:
     try:
         yield
     except OSError as exc:
-        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise StageError("no space left on the device while writing", where=where,
+        if out_of_space(exc):
+            raise StageError(f"no space left on the device while writing ({free_bytes(where) / 2**20:.0f} MB free)",
+                             where=where,
                              fix="free space there and rerun the same command: finished shards are kept") from None
         raise
 
@@ -251,6 +252,16 @@ class RunStore:
             out[r.key.config_hash] = out.get(r.key.config_hash, 0) + 1
         return out
 
+    def refuse_mixed(self, stage: str) -> None:
+        """A :class:`StageError` when the shards of ``stage`` were written under more than one config
+        or stage version (a run of another config was interrupted over this one)."""
+        keys = {(r.key.stage_version, r.key.config_hash) for r in self.records(stage).values()}
+        if len(keys) > 1:
+            counts = ", ".join(f"{h[:12]}: {n}" for h, n in sorted(self.config_hashes(stage).items()))
+            raise StageError(f"stage {stage} holds shards of {len(keys)} different configs or versions "
+                             f"(config hash: shards = {counts})", where=self.stage_dir(stage),
+                             fix=f"finish the run of the config you want to read: labelfactory run -c <config> --until {stage}")
+
     def read_table(self, stage: str, columns: list[str] | None = None) -> pa.Table:
         """Every recorded shard of ``stage`` as one table, in shard order. Clear errors when the stage
         has not run, and when its shards were written under more than one config or stage version
@@ -261,13 +272,17 @@ class RunStore:
         if not files:
             raise StageError(f"stage {stage} has no output in this run", where=d,
                              fix=f"run it first: labelfactory run --until {stage}")
-        keys = {(r.key.stage_version, r.key.config_hash) for r in recs.values()}
-        if len(keys) > 1:
-            counts = ", ".join(f"{h[:12]}: {n}" for h, n in sorted(self.config_hashes(stage).items()))
-            raise StageError(f"stage {stage} holds shards of {len(keys)} different configs or versions "
-                             f"(config hash: shards = {counts})", where=d,
-                             fix=f"finish the run of the config you want to read: labelfactory run -c <config> --until {stage}")
+        self.refuse_mixed(stage)
         return pa.concat_tables([pq.read_table(f, columns=columns) for f in files], promote_options="default")
+
+    @staticmethod
+    def _changed(recorded: ShardKey, key: ShardKey) -> str:
+        """Which part of a cache key differs, first the stage version, then the config."""
+        if recorded.stage_version != key.stage_version:
+            return "stage version changed"
+        if recorded.config_hash != key.config_hash:
+            return "config changed"
+        return "inputs changed"
 
     def shard_is_fresh(self, stage: str, shard: str, key: ShardKey, frames: list[str]) -> tuple[bool, str]:
         """Is the recorded shard reusable for ``key`` and ``frames``? Returns (fresh, reason). Beyond
@@ -277,11 +292,7 @@ class RunStore:
         if rec is None:
             return False, "missing"
         if not rec.key.matches(key):
-            if rec.key.stage_version != key.stage_version:
-                return False, "stage version changed"
-            if rec.key.config_hash != key.config_hash:
-                return False, "config changed"
-            return False, "inputs changed"
+            return False, self._changed(rec.key, key)
         if rec.frames != frames:
             return False, "frames changed"
         path = self.stage_dir(stage) / rec.file
@@ -354,7 +365,7 @@ class RunStore:
         if rec is None:
             return False, "missing"
         if not rec.key.matches(key):
-            return False, "config changed" if rec.key.config_hash != key.config_hash else "inputs changed"
+            return False, self._changed(rec.key, key)
         art = self.artifact_dir(stage)
         if not art.is_dir() or artifact_hash(art) != rec.sha256:
             return False, "artifact changed on disk"
@@ -403,17 +414,21 @@ class RunStore:
 
     def shard_failures(self, stage: str) -> list[dict]:
         """Shards of ``stage`` that failed as a whole: ``{shard, frame_id, error, message, time}``; a
-        garbled note is reported as such rather than raising."""
+        garbled note is reported as such (error ``UnreadableFailureNote``, its message the fix)
+        rather than raising."""
         out = []
         for path in sorted((self.stage_dir(stage) / MANIFEST_DIR / "_failed").glob("*.json")):
             try:
                 info = json.loads(path.read_text())
                 if not isinstance(info, dict):
                     raise ValueError("not an object")
-            except (OSError, ValueError) as exc:
-                info = {"error": "UnreadableFailureNote", "message": f"{path.name}: {exc}"}
+                when = float(info.get("time", 0) or 0)
+            except (OSError, ValueError, TypeError) as exc:
+                info, when = {"error": "UnreadableFailureNote",
+                              "message": f"{path}: {exc} (fix: delete this file and rerun the same command: the shard is "
+                                         "recomputed when it is not fresh)"}, 0.0
             out.append({"shard": path.stem, "frame_id": str(info.get("frame_id", "")), "error": str(info.get("error", "")),
-                        "message": str(info.get("message", "")), "time": float(info.get("time", 0) or 0)})
+                        "message": str(info.get("message", "")), "time": when})
         return out
 
     def failed_frames(self, stage: str) -> int:
