@@ -30,7 +30,7 @@ from pathlib import Path
 from labelfactory.classes import CLASSES
 from labelfactory.eval.constants import ATTRIBUTE_NAMES, TP_EXCLUSIONS
 from labelfactory.eval.export import default_attributes, lidar_to_global
-from labelfactory.export import ExportFormat
+from labelfactory.export import NUSCENES_KINDS, ExportFormat
 from labelfactory.export.pool import Pool, points_in
 
 #: detection class -> the nuScenes category its rows are written under.
@@ -85,4 +85,5 @@ def write(pool: Pool, out_dir: Path) -> list[Path]:
     return paths
 
 
-FORMAT = ExportFormat("nuscenes-annotations", write, "nuScenes v1.0 sample_annotation, instance, category, attribute")
+FORMAT = ExportFormat("nuscenes-annotations", write, "nuScenes v1.0 sample_annotation, instance, category, attribute",
+                      dataset_kinds=NUSCENES_KINDS)

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from labelfactory.eval.export import FrameDetections, write_nuscenes_submission
-from labelfactory.export import ExportFormat
+from labelfactory.export import NUSCENES_KINDS, ExportFormat
 from labelfactory.export.pool import Pool
 
 #: the devkit's limit of boxes per sample.
@@ -45,4 +45,5 @@ def write(pool: Pool, out_dir: Path) -> list[Path]:
     return [write_nuscenes_submission(out_dir / f"results_{pool.stage}.json", frames)]
 
 
-FORMAT = ExportFormat("nuscenes-submission", write, "nuScenes detection results JSON (devkit DetectionEval)")
+FORMAT = ExportFormat("nuscenes-submission", write, "nuScenes detection results JSON (devkit DetectionEval)",
+                      dataset_kinds=NUSCENES_KINDS)

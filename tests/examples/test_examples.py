@@ -1,8 +1,9 @@
 """The example configs run from a fresh clone on the fixtures the repo ships (CI runs them here).
 
 Each ``configs/examples/*.toml`` runs through ``fuse`` into a temporary run directory (the
-relative paths of the configs resolve against the repo root, as for ``make example-*``), and the
-pool holds GT copies of seen classes plus pseudo labels of unseen ones. The COCO detections of the
+relative paths of the configs resolve against the repo root, as for ``make example-*``), the
+pool holds GT copies of seen classes plus pseudo labels of unseen ones, and ``labelfactory
+export`` writes it in every format that applies to the dataset (files parsed back, rows counted). The COCO detections of the
 KITTI example are exactly what ``tools/kitti_coco_detections.py`` makes from the fixture.
 """
 
@@ -10,10 +11,16 @@ from __future__ import annotations
 
 import importlib.util
 import json
+from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 
+from labelfactory.cli import app
 from labelfactory.config import load_config
+from labelfactory.data.safe_pickle import load_data_pickle
+from labelfactory.eval.export import load_submission
+from labelfactory.eval.kitti_labels import parse_kitti_labels
 from labelfactory.runtime.runner import Runner
 from labelfactory.store.run import RunStore
 from tests.conftest import REPO
@@ -135,3 +142,71 @@ def test_the_heldout_table_refuses_a_run_without_held_out_scenes(example_runs):
 
     with pytest.raises(StageError, match="no held-out frames"):
         heldout_table(example_runs("nuscenes"))
+
+
+# ------------------------------------------------------------------------------------ export
+
+FORMATS = ("kitti", "nuscenes-submission", "nuscenes-annotations", "mmdet3d", "openpcdet")
+#: formats that do not apply to the KITTI example (nuScenes sample tokens and tables).
+NUSCENES_ONLY = ("nuscenes-submission", "nuscenes-annotations")
+
+
+def _kitti_rows(out: Path) -> int:
+    return sum(len(parse_kitti_labels(p.read_text(), where=str(p))) for p in (out / "label_2").glob("*.txt"))
+
+
+def _submission_rows(out: Path) -> int:
+    (path,) = out.glob("results_*.json")
+    return sum(len(boxes) for boxes in load_submission(path)["results"].values())
+
+
+def _annotation_rows(out: Path) -> int:
+    tables = {name: json.loads((out / f"{name}.json").read_text()) for name in ("sample_annotation", "instance", "category")}
+    categories = {c["token"] for c in tables["category"]}
+    assert {i["category_token"] for i in tables["instance"]} <= categories
+    assert len(tables["instance"]) == len(tables["sample_annotation"])
+    return len(tables["sample_annotation"])
+
+
+def _info_pickle(out: Path):
+    (path,) = out.glob("labelfactory_infos_*.pkl")
+    return load_data_pickle(path, "export")
+
+
+def _mmdet3d_rows(out: Path) -> int:
+    return sum(len(d["instances"]) for d in _info_pickle(out)["data_list"])
+
+
+def _openpcdet_rows(out: Path) -> int:
+    return sum(len(i["annos"]["name"]) if "annos" in i else len(i["gt_names"]) for i in _info_pickle(out))
+
+
+#: format -> rows its files hold, read back by parsing them.
+ROWS_IN = {"kitti": _kitti_rows, "nuscenes-submission": _submission_rows, "nuscenes-annotations": _annotation_rows,
+           "mmdet3d": _mmdet3d_rows, "openpcdet": _openpcdet_rows}
+
+
+def _export(name: str, run_dir: str, fmt: str, out: Path):
+    """``labelfactory export -c configs/examples/NAME.toml --stage fuse --format FMT --out OUT``."""
+    return CliRunner().invoke(app, ["export", "-c", str(EXAMPLES / f"{name}.toml"), "-s", f'run.dir="{run_dir}"',
+                                    "--stage", "fuse", "--format", fmt, "--out", str(out)])
+
+
+@pytest.mark.parametrize("name", ["kitti", "nuscenes"])
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_example_pool_exports_through_the_cli(name, fmt, example_runs, tmp_path):
+    cfg = example_runs(name)
+    result = _export(name, cfg.run.dir, fmt, tmp_path)
+    if name == "kitti" and fmt in NUSCENES_ONLY:
+        assert result.exit_code == 2, result.output
+        assert f"format {fmt!r} does not apply to dataset kind 'kitti'" in result.output, result.output
+        assert "openpcdet" in result.output and not any(tmp_path.iterdir())
+        return
+    assert result.exit_code == 0, result.output
+    pool_rows = RunStore(cfg.run.dir).read_table("fuse").num_rows
+    info = json.loads((tmp_path / "export.json").read_text())
+    assert (info["format"], info["stage"], info["rows"]) == (fmt, "fuse", pool_rows)
+    assert ROWS_IN[fmt](tmp_path) == info["rows_written"] == pool_rows - sum(info["rows_left_out"].values())
+    assert f"{info['rows_written']} of {pool_rows} rows of fuse as {fmt}" in result.output
+    if name == "kitti":
+        assert info["rows_written"] == pool_rows, info["rows_left_out"]  # every KITTI row is in the image
