@@ -77,11 +77,11 @@ class LocalJitter(Section):
 
     #: jittered copies per seen GT box added as local queries (0 = off).
     copies: int = Field(default=0, ge=0)
-    #: centre noise, metres (x and y; a third of it along z).
+    #: standard deviation of the centre noise, metres (x and y; a third of it along z).
     center: float = Field(default=0.4, ge=0.0)
-    #: noise of the log size, per axis.
+    #: standard deviation of the log-size noise, per axis.
     log_size: float = Field(default=0.15, ge=0.0)
-    #: yaw noise, radians.
+    #: standard deviation of the yaw noise, radians.
     yaw: float = Field(default=0.25, ge=0.0)
     #: probability that a copy's heading is turned a half turn.
     flip: float = Field(default=0.25, ge=0.0, le=1.0)
