@@ -19,13 +19,13 @@ class BEVGrid(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    #: rear edge of the grid along the LiDAR x axis, metres.
+    #: lower edge of the grid along the LiDAR x axis, metres.
     x_min: float = -51.2
-    #: front edge along x, metres (x_max - x_min must be a whole number of cells).
+    #: upper edge along x, metres (x_max - x_min must be a whole number of cells).
     x_max: float = 51.2
-    #: right edge along the LiDAR y axis, metres.
+    #: lower edge of the grid along the LiDAR y axis, metres.
     y_min: float = -51.2
-    #: left edge along y, metres (y_max - y_min must be a whole number of cells).
+    #: upper edge along y, metres (y_max - y_min must be a whole number of cells).
     y_max: float = 51.2
     #: lowest height the model looks at (points below are cropped), metres.
     z_min: float = -5.0
