@@ -171,7 +171,7 @@ def _config_model() -> type[BaseModel]:
         "holdout": (HoldoutSection, HoldoutSection()),
     }
     for name, stage in all_stages().items():
-        fields[name] = (stage.config_type, stage.config_type())
+        fields[name] = (SerializeAsAny[stage.config_type], stage.config_type())  # a union section dumps its own keys
     return create_model("RunConfig", __config__=ConfigDict(extra="forbid"), **fields)
 
 
@@ -227,8 +227,28 @@ def _format_validation(exc: ValidationError, source: str) -> ConfigError:
                        fix="fix or remove the keys above; `labelfactory config` prints every valid key with its default")
 
 
+def _refuse_undecodable(data: Any, key: str = "") -> None:
+    """A :class:`ConfigError` naming the first key whose text holds bytes that are not UTF-8 (a
+    surrogate-escaped path from the command line, e.g. ``run.dir`` of ``os.fsdecode(b"runs/\\xff")``)."""
+    if isinstance(data, dict):
+        for k, v in data.items():
+            _refuse_undecodable(v, f"{key}.{k}" if key else str(k))
+    elif isinstance(data, list):
+        for i, v in enumerate(data):
+            _refuse_undecodable(v, f"{key}[{i}]")
+    elif isinstance(data, str):
+        try:
+            data.encode("utf-8")
+        except UnicodeEncodeError:
+            raw = data.encode("utf-8", "surrogateescape")
+            raise ConfigError(f"the value holds bytes that are not UTF-8 ({raw!r})", where=key,
+                              fix=f"rename it to a UTF-8 name (or make a link with a UTF-8 name to it) and set {key} "
+                                  "to that") from None
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> BaseModel:
-    """Read a TOML config (or the defaults when ``path`` is None), apply overrides, validate."""
+    """Read a TOML config (or the defaults when ``path`` is None), apply overrides, validate (text
+    that is not UTF-8 is refused naming its key)."""
     data: dict = {}
     source = "<defaults>"
     if path is not None:
@@ -246,6 +266,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"not valid TOML: {exc}", where=path) from None
     data = apply_overrides(data, overrides or [])
+    _refuse_undecodable(data)
     try:
         cfg = config_model().model_validate(data)
     except ValidationError as exc:
@@ -292,5 +313,5 @@ def canonical_hash(obj: Any) -> str:
 def stage_config_hash(cfg: BaseModel, stage_name: str, uses: tuple[str, ...]) -> str:
     """Cache-key hash of one stage: its own section plus the global sections it uses."""
     data = config_to_dict(cfg)
-    views = {u: getattr(getattr(cfg, u), "hash_view", lambda u=u: data[u])() for u in uses}
-    return canonical_hash({"stage": data[stage_name], "uses": views})
+    views = {u: getattr(getattr(cfg, u), "hash_view", lambda u=u: data[u])() for u in (stage_name, *uses)}
+    return canonical_hash({"stage": views.pop(stage_name), "uses": views})

@@ -2,14 +2,18 @@
 
 A *model file* holds ``{"format", "kind", "config", "state_dict"}`` and rebuilds the model without the
 code that trained it (:func:`load_model`). A *training checkpoint* (``ckpt-<step>.pt`` in a work
-directory) also holds the optimizer state, the torch RNG state and the completed step count, so that
-resuming continues exactly where the run stopped. A fit stage's *artifact* is a folder with the
-model file ``model.pt`` and ``model.json`` (what the stage reports about the training)
-(:func:`save_artifact` / :func:`load_artifact`). A model of a vocabulary other than nuScenes' (the
+directory) also holds the optimizer state, the torch RNG state, the completed step count and the
+intra-op thread count and torch version it was trained under (:mod:`labelfactory.models.threads`),
+so that resuming continues exactly where the run stopped. A fit stage's *artifact* is a folder with the
+model file ``model.pt`` and ``model.json`` (what the stage reports about the training, with the
+thread count and torch version it ran under) (:func:`save_artifact` / :func:`load_artifact`). A model of a vocabulary other than nuScenes' (the
 default) records it in both files under ``vocabulary`` (its table); loading rebuilds the model over
 it and checks it against the run's. Every file is written to a temp name and renamed
 into place (:func:`labelfactory.store.atomic.atomic_path`); unreadable checkpoints are skipped when
-resuming, falling back to the previous good one.
+resuming, falling back to the previous good one. A file that cannot be written for lack of space (an
+``OSError`` ENOSPC/EDQUOT, or torch's writer ``RuntimeError`` such as ``unexpected pos`` with too little
+free space) is a :class:`StageError` naming it, the free space and the step a rerun resumes from; its
+temp file is removed.
 """
 
 from __future__ import annotations
@@ -28,7 +32,8 @@ from labelfactory.errors import StageError
 from labelfactory.models.config import StudentConfig, TeacherConfig
 from labelfactory.models.student import CenterPointStudent
 from labelfactory.models.teacher import BEVTeacher
-from labelfactory.store.atomic import atomic_path
+from labelfactory.models.threads import provenance
+from labelfactory.store.atomic import atomic_path, free_bytes, out_of_space
 
 log = logging.getLogger(__name__)
 
@@ -55,11 +60,54 @@ def build_model(cfg: TeacherConfig | StudentConfig, seed: int = 0) -> Model:
     raise TypeError(f"expected TeacherConfig or StudentConfig, got {type(cfg).__name__}")
 
 
+#: How torch's zip writer reports a failed write (it never says why: usually a full disk).
+_TORCH_WRITE_FAILED = ("unexpected pos", "file write failed", "PytorchStreamWriter failed")
+
+
+def _tensor_bytes(obj: Any) -> int:
+    """Bytes of the tensors in a (nested) dict: about the size of its torch file."""
+    if isinstance(obj, torch.Tensor):
+        return obj.numel() * obj.element_size()
+    if isinstance(obj, dict):
+        return sum(_tensor_bytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(_tensor_bytes(v) for v in obj)
+    return 0
+
+
+def _write_error(exc: BaseException, path: Path, needed: int) -> StageError | None:
+    """The clear error for a torch file that could not be written, or None when ``exc`` is not a
+    failed write (then it is raised as it is)."""
+    torch_write = isinstance(exc, RuntimeError) and any(m in str(exc) for m in _TORCH_WRITE_FAILED)
+    if not (out_of_space(exc) or torch_write):
+        return None
+    free = free_bytes(path.parent)
+    if _CKPT_RE.match(path.name):
+        done = list_checkpoints(path.parent)
+        resume = f"resume from step {done[0][0]}" if done else "start training again (no checkpoint was written yet)"
+    else:
+        resume = "resume training from its last checkpoint"
+    mb = f"{free / 2**20:.0f} MB free"
+    if out_of_space(exc) or free < needed:
+        return StageError(f"no space left on the device writing {path} ({mb}, the file needs about "
+                          f"{needed / 2**20:.0f} MB)", where=path.parent,
+                          fix=f"free space and rerun the same command to {resume}")
+    return StageError(f"writing {path} failed (torch: {str(exc).strip()[:200]}; {mb})", where=path.parent,
+                      fix=f"check the device (a quota, a removed folder) and rerun the same command to {resume}")
+
+
 def save_torch(obj: dict[str, Any], path: str | Path) -> Path:
-    """``torch.save`` to a temp file next to ``path``, then rename (never a half-written file)."""
+    """``torch.save`` to a temp file next to ``path``, then rename (never a half-written file, no temp
+    file left behind). A write that fails for lack of space is a :class:`StageError` (module docstring)."""
     path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(obj, tmp)
+    except (OSError, RuntimeError) as exc:
+        error = _write_error(exc, path, _tensor_bytes(obj))
+        if error is None:
+            raise
+        raise error from None
     return path
 
 
@@ -109,11 +157,13 @@ def load_model(path: str | Path) -> Model:
 
 
 def save_artifact(out_dir: str | Path, model: Model, info: dict) -> Path:
-    """Write ``model.pt`` and ``model.json`` (``info`` + the model's kind and config hash)."""
+    """Write ``model.pt`` and ``model.json`` (``info`` + the model's kind and config hash, the thread
+    count in force and the torch version)."""
     out_dir = Path(out_dir)
     path = save_model(model, out_dir / MODEL_FILE)
     config = model.cfg.model_dump(mode="json")
-    meta = {"kind": model.kind, "model_config_hash": canonical_hash(config), **_vocabulary_record(model), **info}
+    meta = {"kind": model.kind, "model_config_hash": canonical_hash(config), **_vocabulary_record(model), **provenance(),
+            **info}
     (out_dir / INFO_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True, default=float) + "\n")
     return path
 
@@ -148,7 +198,8 @@ def list_checkpoints(work_dir: str | Path) -> list[tuple[int, Path]]:
 
 
 def save_checkpoint(work_dir: str | Path, step: int, model: Model, optimizer: torch.optim.Optimizer, keep: int = 2) -> Path:
-    """Write the training state after ``step`` completed steps; keep the newest ``keep`` checkpoints."""
+    """Write the training state after ``step`` completed steps (with :func:`provenance`); keep the newest
+    ``keep`` checkpoints."""
     path = save_torch(
         {
             "format": CHECKPOINT_FORMAT,
@@ -158,6 +209,7 @@ def save_checkpoint(work_dir: str | Path, step: int, model: Model, optimizer: to
             "model": model.state_dict(),
             "optimizer": optimizer.state_dict(),
             "torch_rng": torch.get_rng_state(),
+            **provenance(),
         },
         checkpoint_path(work_dir, step),
     )

@@ -16,6 +16,8 @@ from pathlib import Path
 from labelfactory.store.atomic import write_bytes_atomic
 
 MANIFEST_DIR = "_manifest"
+#: The fields of each entry of a record's ``failed`` list.
+FAILED_FIELDS: tuple[str, ...] = ("frame_id", "error", "message")
 
 
 @dataclass
@@ -48,8 +50,15 @@ class ShardRecord:
 
     @classmethod
     def from_json(cls, text: str) -> "ShardRecord":
+        """The record of ``text``; ``ValueError`` when it is not a record, e.g. a ``failed`` entry that
+        is not ``{frame_id, error, message}`` strings (the shard is then recomputed, like any
+        unreadable record)."""
         data = json.loads(text)
         data["key"] = ShardKey(**data["key"])
+        failed = data.get("failed", [])
+        if not isinstance(failed, list) or not all(
+                isinstance(f, dict) and all(isinstance(f.get(k), str) for k in FAILED_FIELDS) for f in failed):
+            raise ValueError(f"malformed failed entries (each must hold {', '.join(FAILED_FIELDS)} strings)")
         return cls(**data)
 
 
