@@ -131,6 +131,7 @@ LABELS_CODEC = BoxCodec("labels", LABELS, {
 })
 GT_CODEC = BoxCodec("gt_rows", GT_ROWS, {
     "frame_id": "frame_ids", "gt_id": "ids", "class_name": "classes", "num_points": "num_points",
+    "attribute": "attributes",
 })
 
 #: Codecs by schema name.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pyarrow as pa
 import pytest
@@ -111,9 +113,11 @@ def test_read_boxes_tells_proposals_from_labels():
 
 def test_gt_rows_of_a_frames_table_decode_like_the_frame():
     fr = frame([[10, 0, 0, 4, 2, 1.5, 0], [20, 1, 0, 7, 2.5, 3, 0.5]], ["car", "truck"])
+    fr = replace(fr, gt=replace(fr.gt, attributes=["vehicle.parked", ""]))
     gt = GT_CODEC.decode(gt_table(frames_table([frame_to_row(fr, 100)])))
     np.testing.assert_array_equal(gt.boxes, fr.gt.boxes)
     assert gt.ids.tolist() == fr.gt.ids.tolist() and gt.classes.tolist() == fr.gt.classes.tolist()
+    assert gt.attributes.tolist() == fr.gt.attributes.tolist() == ["vehicle.parked", ""]
     np.testing.assert_array_equal(box_array(gt_table(frames_table([frame_to_row(fr, 100)]))), fr.gt.boxes)
 
 
