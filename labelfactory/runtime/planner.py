@@ -193,7 +193,7 @@ class Planner:
             key = ShardKey(stage.version, cfg_hash, dict(rec.key.inputs))
             fresh, reason = self.store.shard_is_fresh(stage.name, name, key, rec.frames)
             out.append(ShardPlan(name, rec.frames, key, fresh, reason))
-        out += [ShardPlan(f["shard"], [], None, False, "shard failed") for f in self.store.shard_failures(stage.name)
+        out += [ShardPlan(f["shard"], [], None, False, "missing") for f in self.store.shard_failures(stage.name)
                 if f["shard"] not in recs]
         return out
 
@@ -219,10 +219,12 @@ class Planner:
             if not recs:
                 out.append(Staleness(name, NOT_RUN, len(plans), len(plans)))
                 continue
+            failed = {f["shard"] for f in self.store.shard_failures(name)}
             by_reason: dict[str, list[ShardPlan]] = {}
             for p in plans:
                 if not p.fresh and p.reason != WAITING:
-                    by_reason.setdefault(p.reason, []).append(p)
+                    reason = f"failed ({self.store.failures_path.name} says why)" if p.shard in failed else p.reason
+                    by_reason.setdefault(reason, []).append(p)
             for reason, stale in by_reason.items():
                 made: tuple[str, ...] = ()
                 current = ""

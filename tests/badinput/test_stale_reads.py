@@ -123,3 +123,23 @@ def test_inspect_shows_each_config_hash_with_its_shard_count(fused_run, tmp_path
     (copy / "_manifest" / "00001.json").write_text(json.dumps(rec))
     shown = invoke("inspect", str(copy))
     assert shown.output.count(": 1 shard(s)") == 2 and "eeeeeeeeeeeeeeee" in shown.output, shown.output
+
+
+def test_a_shard_that_failed_is_named_as_failed_not_read_around(small_dataset, tmp_path):
+    """A gbs shard failed as a whole (its failure note, no shard): the reader says so instead of
+    reporting the other shard alone."""
+    import json
+
+    run_dir = tmp_path / "run"
+    args = set_args(run_dir, small_dataset, shard_size=2)
+    assert invoke("run", *args, "--until", "gbs").exit_code == 0
+    (run_dir / "gbs" / "part-00001.parquet").unlink()
+    (run_dir / "gbs" / "_manifest" / "00001.json").unlink()
+    note = run_dir / "gbs" / "_manifest" / "_failed" / "00001.json"
+    note.parent.mkdir(parents=True, exist_ok=True)
+    note.write_text(json.dumps({"frame_id": "", "error": "MemoryError", "message": "out of memory", "time": 0}))
+    result = invoke(*READERS["report"], *args, "--out", str(tmp_path / "report"))
+    assert result.exit_code == 1, result.output
+    assert "1 of 2 gbs shard(s): failed (_failures.parquet says why)" in result.output, result.output
+    anyway = invoke(*READERS["report"], *args, "--allow-stale", "--out", str(tmp_path / "report"))
+    assert anyway.exit_code == 0 and "warning: reading gbs, which is not fresh" in anyway.output, anyway.output
