@@ -90,3 +90,19 @@ def test_a_full_disk_writing_the_model_file_is_a_clear_error(tmp_path, monkeypat
     with pytest.raises(StageError, match="no space left on the device writing .*model.pt"):
         checkpoint.save_model(build_model(STUDENT, 0), tmp_path / "model.pt")
     assert _files(tmp_path) == []
+
+
+def test_labelfactory_run_prints_the_error_line_and_leaves_no_temp_in_the_work_dir(small_dataset, tmp_path, monkeypatch):
+    from tests.distributed.pipeline import invoke, set_args
+
+    run_dir = tmp_path / "run"
+    args = set_args(run_dir, small_dataset, shard_size=2)
+    assert invoke("run", *args, "--until", "match").exit_code == 0
+    _failing_save(monkeypatch, RuntimeError(TORCH_WRITE), after=0)
+    monkeypatch.setattr(checkpoint, "free_bytes", lambda path: 0)
+    result = invoke("run", *args, "--until", "teacher")
+    assert result.exit_code == 1, result.output
+    assert "error:" in result.output and "no space left on the device writing" in result.output, result.output
+    assert "fix: free space and rerun the same command" in result.output and "Traceback" not in result.output
+    left = sorted(p.name for p in (run_dir / "teacher" / "_work").rglob("*") if p.is_file())
+    assert left == ["history.jsonl"], "the loss log only: no checkpoint, no temp file"
