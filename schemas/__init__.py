@@ -47,6 +47,14 @@ CAMERA_STRUCT = pa.struct(
     ]
 )
 
+SWEEP_STRUCT = pa.struct(
+    [
+        pa.field("lidar_path", pa.string()),
+        pa.field("timestamp", pa.int64()),
+        pa.field("sweep2lidar", pa.list_(pa.float64(), 16)),
+    ]
+)
+
 GT_STRUCT = pa.struct(
     [
         pa.field("gt_id", pa.string()),
@@ -75,6 +83,9 @@ FRAMES = pa.schema(
         field("ego2global", pa.list_(pa.float64(), 16), "4x4 row-major ego->global transform"),
         field("cameras", pa.list_(CAMERA_STRUCT), "cameras: K 3x3 row-major pixels, lidar2cam 4x4 row-major (OpenCV camera frame)"),
         field("gt", pa.list_(GT_STRUCT), "ground-truth boxes in the box convention: " + BOX_CONVENTION),
+        field("nsweeps", pa.int32(), "dataset.sweeps: LiDAR clouds the frame's points accumulate (1 = this sweep alone)"),
+        field("sweeps", pa.list_(SWEEP_STRUCT), "past sweeps accumulated into the frame, newest first (at most "
+              "nsweeps - 1): lidar_path, timestamp us, sweep2lidar 4x4 row-major sweep sensor -> this frame's lidar"),
     ]
 )
 

@@ -4,7 +4,9 @@ One row per frame (schemas.FRAMES): ids, sensor file paths, calibration, poses a
 box convention. Every frame is validated here (points readable and finite, at least one camera,
 images present) so later stages can trust the index. Points farther than the LiDAR format's
 ``max_range`` are corrupt returns: every reader drops them (``num_points`` counts the rest) and
-ingest logs a warning per frame with their count.
+ingest logs a warning per frame with their count. With ``dataset.sweeps > 1`` the row also holds
+the frame's past sweeps (paths, timestamps, sweep -> lidar transforms), each file checked here
+the same way, so workers accumulate them without the dataset's tables.
 """
 
 from __future__ import annotations
@@ -47,13 +49,22 @@ def _check_image(cam) -> None:
                         f"{cam.width}x{cam.height}", where=cam.image_path, fix="use the images the calibration belongs to")
 
 
+def _read_lidar(frame, path: str):
+    """The points of one LiDAR file of ``frame`` (shape and finiteness validated, errors naming the
+    file); a warning counts the points beyond the format's ``max_range``, which are dropped."""
+    points, dropped = read_points(path, frame.lidar_format)
+    if dropped:
+        log.warning("%s: frame %s: %d of %d points lie farther than %g m from the sensor and are dropped", path,
+                    frame.frame_id, dropped, dropped + points.shape[0], lidar_format(frame.lidar_format).max_range)
+    return points
+
+
 def run_frame(ctx: FrameContext[IngestConfig]) -> pa.Table:
     frame = ctx.frame
     cfg = ctx.section
-    points, dropped = read_points(frame.lidar_path, frame.lidar_format)  # validates shape and finiteness, names the file
-    if dropped:
-        log.warning("%s: frame %s: %d of %d points lie farther than %g m from the sensor and are dropped", frame.lidar_path,
-                    frame.frame_id, dropped, dropped + points.shape[0], lidar_format(frame.lidar_format).max_range)
+    points = _read_lidar(frame, frame.lidar_path)
+    for sweep in frame.sweeps:  # dataset.sweeps > 1: the past sweeps the frame accumulates, checked the same way
+        _read_lidar(frame, sweep.lidar_path)
     if cfg.require_cameras and not frame.cameras:
         raise DataError("frame has no cameras", where=f"frame {frame.frame_id}",
                         fix="check the dataset's camera calibration, or set ingest.require_cameras=false")
@@ -67,5 +78,5 @@ def run_frame(ctx: FrameContext[IngestConfig]) -> pa.Table:
     return frames_table([frame_to_row(frame, points.shape[0])])
 
 
-STAGE = Stage(name="ingest", version="3", kind="source", config_type=IngestConfig, inputs=(), schema=FRAMES,
+STAGE = Stage(name="ingest", version="4", kind="source", config_type=IngestConfig, inputs=(), schema=FRAMES,
               run_frame=run_frame, uses=("dataset",), description="frame index from the dataset adapter")

@@ -50,6 +50,10 @@ class DatasetConfig(BaseModel):
     cameras: list[str] = []
     #: keep only the first ``max_frames`` frames (in list order); 0 = all.
     max_frames: int = Field(default=0, ge=0)
+    #: LiDAR sweeps per frame: the keyframe plus up to ``sweeps - 1`` past sweeps, motion-compensated
+    #: into its lidar frame with a time lag (:mod:`labelfactory.data.sweeps`); kinds with past sweeps
+    #: only (nuscenes, nuscenes-info, synthetic). Left out of the cache key at its default.
+    sweeps: int = Field(default=1, ge=1, exclude_if=lambda v: v == 1)
 
     def __new__(cls, *args: Any, **data: Any):
         if cls is DatasetConfig:
@@ -135,6 +139,10 @@ def make_adapter(cfg: DatasetConfig, vocabulary: Vocabulary | None = None) -> Ad
     mapped into ``vocabulary`` (None: the nuScenes vocabulary). An adapter maps into another
     vocabulary through its ``for_vocabulary(vocabulary)``; a kind without one is refused with it."""
     adapter = adapter_kinds()[cfg.kind].build(cfg)
+    if getattr(adapter, "sweeps", 1) != cfg.sweeps:
+        raise ConfigError(f"dataset kind {cfg.kind!r} has no past LiDAR sweeps (dataset.sweeps = {cfg.sweeps})",
+                          where="dataset.sweeps", fix="set dataset.sweeps = 1, or use a kind with sweeps (nuscenes, "
+                                                      "nuscenes-info, synthetic)")
     if vocabulary is None or vocabulary.name == DEFAULT_VOCABULARY:
         return adapter
     remap = getattr(adapter, "for_vocabulary", None)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from labelfactory.data.lidar import lidar_format
+from labelfactory.data.sweeps import Sweep, accumulate
 from labelfactory.errors import DataError
 from labelfactory.geometry.boxes import BOX_DIM
 
@@ -96,10 +97,13 @@ class GTBoxes:
 
 @dataclass(frozen=True)
 class Frame:
-    """One LiDAR sweep with its cameras and (optional) GT.
+    """One LiDAR keyframe sweep (with its past sweeps) with its cameras and (optional) GT.
 
     ``lidar2ego`` / ``ego2global``: (4, 4) poses, identity when the dataset has none.
     ``timestamp``: microseconds. ``lidar_format``: a name in :data:`labelfactory.data.lidar.LIDAR_FORMATS`.
+    ``nsweeps``: ``dataset.sweeps``, the clouds :meth:`points` accumulates (1: the keyframe file
+    alone, as read); ``sweeps``: the past sweeps it accumulates, newest first, at most
+    ``nsweeps - 1`` (fewer at the start of a scene). See :mod:`labelfactory.data.sweeps`.
     """
 
     frame_id: str
@@ -112,6 +116,15 @@ class Frame:
     lidar2ego: np.ndarray = field(default_factory=lambda: np.eye(4))
     ego2global: np.ndarray = field(default_factory=lambda: np.eye(4))
     dataset: str = ""
+    nsweeps: int = 1
+    sweeps: tuple[Sweep, ...] = ()
+
+    def __post_init__(self) -> None:
+        if int(self.nsweeps) < 1 or len(self.sweeps) > int(self.nsweeps) - 1:
+            raise DataError(f"a frame of {self.nsweeps} sweep(s) cannot hold {len(self.sweeps)} past sweeps",
+                            where=f"frame {self.frame_id}", fix="set dataset.sweeps >= 1")
+        object.__setattr__(self, "nsweeps", int(self.nsweeps))
+        object.__setattr__(self, "sweeps", tuple(self.sweeps))
 
     def camera(self, name: str) -> Camera:
         for cam in self.cameras:
@@ -120,8 +133,21 @@ class Frame:
         raise DataError(f"frame has no camera {name!r} (has {[c.name for c in self.cameras]})", where=f"frame {self.frame_id}")
 
     def points(self) -> np.ndarray:
-        """The frame's LiDAR points, (P, C) float32 with C >= 4 (x, y, z, intensity, ...)."""
-        return load_points(self.lidar_path, self.lidar_format)
+        """The frame's LiDAR points in its lidar frame, (P, C) float32, C the format's ``dims``
+        (x, y, z, intensity, ...): the keyframe file with ``nsweeps = 1``, else the keyframe and
+        its past sweeps accumulated (:meth:`points_and_lag`)."""
+        if self.nsweeps == 1:
+            return load_points(self.lidar_path, self.lidar_format)
+        return self.points_and_lag()[0]
+
+    def points_and_lag(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(points, lag)``: :meth:`points` and each point's time lag (P,) float64, seconds before
+        the keyframe (0 for the keyframe's own points, and for every point with ``nsweeps = 1``)."""
+        key = load_points(self.lidar_path, self.lidar_format)
+        if self.nsweeps == 1:
+            return key, np.zeros(key.shape[0])
+        past = [load_points(s.lidar_path, self.lidar_format) for s in self.sweeps]
+        return accumulate(key, self.timestamp, self.sweeps, past)
 
 
 def load_points(path: str | Path, fmt: str) -> np.ndarray:

@@ -2,7 +2,10 @@
 
 Frames are the keyframes (``sample`` records) of every scene, ordered by scene name, then
 timestamp; the frame id is the sample token. Each frame has the LIDAR_TOP sweep and the camera
-keyframes of the same sample.
+keyframes of the same sample. With ``dataset.sweeps = N > 1`` a frame also carries up to N - 1
+past LiDAR sweeps: the ``sample_data`` records along ``prev`` from the keyframe's (the devkit's
+``from_file_multisweep`` walk: keyframe or not, fewer at the start of a scene), each with its own
+calibration and ego pose (:mod:`labelfactory.data.sweeps`); a missing sweep file is an error.
 
 Conversions (devkit semantics, without the devkit):
 
@@ -32,6 +35,7 @@ from labelfactory.classes import CategoryMap
 from labelfactory.data.adapters import AdapterKind, DatasetConfig
 from labelfactory.data.checks import check_lidar_file, check_unique, fingerprint_of, read_image_size, select_cameras
 from labelfactory.data.frame import Camera, Frame, GTBoxes
+from labelfactory.data.sweeps import Sweep, check_sweep_files, sweep_to_keyframe
 from labelfactory.geometry.poses import invert_pose, pose_matrix
 from labelfactory.geometry.rotations import quaternion_to_matrix, yaw_of
 from labelfactory.errors import DataError, UnknownClassError
@@ -93,11 +97,12 @@ class NuScenesAdapter:
     """Frames of a nuScenes v1.0 table set. See the module docstring for the conversions."""
 
     def __init__(self, root: str | Path, version: str = "v1.0-mini", cameras: list[str] | tuple[str, ...] = (),
-                 max_frames: int = 0, name: str = "nuscenes"):
+                 max_frames: int = 0, name: str = "nuscenes", sweeps: int = 1):
         self.name = name
+        self.sweeps = int(sweeps)
         self.root = Path(root).absolute()
         self.version = version
-        self._args = (root, version, list(cameras), max_frames, name)
+        self._args = (root, version, list(cameras), max_frames, name, self.sweeps)
         self.table_dir = self.root / version
         tables = self._read_tables()
         try:
@@ -172,6 +177,7 @@ class NuScenesAdapter:
         channel_of = {tok: sensor[c["sensor_token"]]["channel"] for tok, c in self._calib.items()}
         cams = {s["channel"] for s in sensor.values() if s["modality"] == "camera"}
         self._camera_channels = [c for c in NUSCENES_CAMERAS if c in cams] + sorted(cams - set(NUSCENES_CAMERAS))
+        self._sample_data = {sd["token"]: sd for sd in sample_data}
         self._keyframes: dict[str, dict[str, dict]] = defaultdict(dict)
         for sd in sample_data:
             if sd["is_key_frame"]:
@@ -206,6 +212,8 @@ class NuScenesAdapter:
         sample = self._sample(frame_id)
         sds = [self._keyframes.get(frame_id, {}).get(c) for c in (LIDAR_CHANNEL, *self.cameras)]
         sds = [sd for sd in sds if sd is not None]
+        lidar_sd = self._keyframes.get(frame_id, {}).get(LIDAR_CHANNEL)
+        sds += self._past_sweeps(lidar_sd, strict=False) if lidar_sd is not None else []
         anns = self._sample_anns.get(frame_id, [])
         neighbours = [self._ann.get(a[k]) for a in anns for k in ("prev", "next") if a[k]]
         records = {
@@ -238,6 +246,7 @@ class NuScenesAdapter:
             lidar2global = ego2global @ lidar2ego
             cameras = tuple(self._camera(sds, name, lidar2global, where) for name in self.cameras)
             gt = self._gt(frame_id, lidar2global)
+            sweeps = self._sweeps(lidar_sd, lidar2ego, ego2global, where)
         except KeyError as exc:
             raise DataError(f"missing record or field {exc}", where=where,
                             fix="the tables are incomplete or from different versions; re-copy the table folder") from None
@@ -252,6 +261,8 @@ class NuScenesAdapter:
             lidar2ego=lidar2ego,
             ego2global=ego2global,
             dataset=self.name,
+            nsweeps=self.sweeps,
+            sweeps=sweeps,
         )
 
     def annotations_2d(self, frame_id: str) -> list[dict]:
@@ -273,6 +284,34 @@ class NuScenesAdapter:
         except ValueError as exc:
             raise DataError(f"bad pose in record {record.get('token')}: {exc}", where=self.table_dir,
                             fix="fix the translation (3 floats) / rotation (w, x, y, z quaternion) of the record") from None
+
+    def _past_sweeps(self, lidar_sd: dict, strict: bool = True) -> list[dict]:
+        """The ``sample_data`` records of up to ``sweeps - 1`` LiDAR sweeps before ``lidar_sd``, newest
+        first, along ``prev`` (keyframe or not, as the devkit walks; fewer where the chain ends). A
+        ``prev`` token without a record is an error, or (``strict=False``) the end of the chain."""
+        chain, sd = [], lidar_sd
+        while len(chain) < self.sweeps - 1 and sd["prev"]:
+            if sd["prev"] not in self._sample_data:
+                if not strict:
+                    break
+                raise DataError(f"sample_data {sd['token']} has prev {sd['prev']!r}, which is not in sample_data.json",
+                                where=self.table_dir / "sample_data.json",
+                                fix="re-copy sample_data.json (with its sweep records), or set dataset.sweeps = 1")
+            sd = self._sample_data[sd["prev"]]
+            chain.append(sd)
+        return chain
+
+    def _sweeps(self, lidar_sd: dict, lidar2ego: np.ndarray, ego2global: np.ndarray, where: str) -> tuple[Sweep, ...]:
+        """The past sweeps of a keyframe, each with its own calibration and ego pose (module docstring)."""
+        past = self._past_sweeps(lidar_sd)
+        paths = [self.root / sd["filename"] for sd in past]
+        check_sweep_files(paths, "nuscenes_bin", self.sweeps, where)
+        return tuple(
+            Sweep(str(path), int(sd["timestamp"]),
+                  sweep_to_keyframe(lidar2ego, ego2global, self._pose(self._calib[sd["calibrated_sensor_token"]]),
+                                    self._pose(self._ego[sd["ego_pose_token"]])))
+            for sd, path in zip(past, paths)
+        )
 
     def _camera(self, sds: dict, channel: str, lidar2global: np.ndarray, where: str) -> Camera:
         sd = sds.get(channel)
@@ -377,5 +416,6 @@ class NuScenesConfig(DatasetConfig):
     version: str = "v1.0-mini"
 
 
-ADAPTER = AdapterKind("nuscenes", NuScenesConfig, lambda c: NuScenesAdapter(c.root, c.version, c.cameras, c.max_frames),
+ADAPTER = AdapterKind("nuscenes", NuScenesConfig,
+                      lambda c: NuScenesAdapter(c.root, c.version, c.cameras, c.max_frames, sweeps=c.sweeps),
                       NUSCENES_CATEGORIES)

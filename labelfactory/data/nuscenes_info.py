@@ -22,6 +22,14 @@ holds everything in the lidar frame:
 Relative file names resolve against the .pkl's folder, then against ``samples/<channel>/``
 under it (mmdetection3d's default data prefix).
 
+Past sweeps (``dataset.sweeps = N > 1``): the first N - 1 of the entry's v2 ``lidar_sweeps``
+(``lidar_points.lidar_path``, ``lidar_points.lidar2ego`` + ``ego2global`` or else
+``lidar_points.lidar2sensor``, ``timestamp`` in seconds) or v1 ``sweeps`` (``data_path``,
+``sensor2lidar_rotation`` / ``sensor2lidar_translation``, ``timestamp`` in microseconds), newest
+first; a sweep file resolves under the .pkl's folder (:meth:`NuScenesInfoAdapter._sweep_file`).
+An entry without such a list, or sweep files that are not there, is an error naming them (with
+``dataset.sweeps = 1`` none is read). Accumulation: :mod:`labelfactory.data.sweeps`.
+
 The .pkl is a Python pickle (mmdetection3d stores its infos so), and a plain ``pickle.load`` can
 run code. It is read by :func:`labelfactory.data.safe_pickle.load_data_pickle`, which builds only
 builtin containers/scalars and numpy arrays/scalars and refuses any other class with an error
@@ -32,6 +40,7 @@ path, size, mtime and inode), so the driver reads it once per run and each worke
 from __future__ import annotations
 
 import logging
+import contextlib
 from pathlib import Path
 from typing import Literal
 
@@ -42,6 +51,7 @@ from labelfactory.data.checks import check_lidar_file, check_unique, fingerprint
 from labelfactory.data.nuscenes import NUSCENES_CAMERAS, NUSCENES_CATEGORIES
 from labelfactory.data.safe_pickle import load_data_pickle
 from labelfactory.data.frame import Camera, Frame, GTBoxes
+from labelfactory.data.sweeps import Sweep, check_sweep_files, sweep_to_keyframe
 from labelfactory.errors import DataError, UnknownClassError
 from labelfactory.geometry.boxes import normalize_yaw
 
@@ -64,8 +74,9 @@ class NuScenesInfoAdapter:
     name = "nuscenes-info"
 
     def __init__(self, root: str | Path, info_file: str | Path = "", cameras: list[str] | tuple[str, ...] = (),
-                 max_frames: int = 0):
-        self._args = (root, info_file, list(cameras), max_frames)
+                 max_frames: int = 0, sweeps: int = 1):
+        self.sweeps = int(sweeps)
+        self._args = (root, info_file, list(cameras), max_frames, self.sweeps)
         self.root = Path(root).absolute()
         self.info_path = _find_info_file(self.root, str(info_file))
         self.base = self.info_path.parent
@@ -123,6 +134,9 @@ class NuScenesInfoAdapter:
         files = [self._resolve(entry.get("lidar_points", {}).get("lidar_path", ""), LIDAR_CHANNEL)]
         images = entry.get("images", {})
         files += [self._resolve(images[c].get("img_path", ""), c) for c in self.cameras if c in images]
+        if self.sweeps > 1:
+            with contextlib.suppress(DataError, KeyError, TypeError):  # load() reports a malformed sweep list
+                files += [self._sweep_file(key, sw) for key, sw in self._sweep_entries(entry, "")]
         records = {"entry": entry, "cameras": self.cameras, "labels": sorted(self._label_class.items(), key=str)}
         return fingerprint_of(self.name, records, files)
 
@@ -140,12 +154,13 @@ class NuScenesInfoAdapter:
             gt = self._gt(entry, frame_id, where)
             lidar2ego = _matrix(lidar["lidar2ego"], (4, 4), "lidar2ego", where)
             ego2global = _matrix(entry["ego2global"], (4, 4), "ego2global", where)
+            sweeps = self._sweeps(entry, lidar2ego, ego2global, where)
         except KeyError as exc:
             raise DataError(f"info entry misses field {exc}", where=where,
                             fix="re-create the info file with mmdetection3d >= 1.1") from None
         timestamp = int(round(float(entry["timestamp"]) * 1e6))  # seconds -> microseconds
         return Frame(frame_id, self._scene_id(entry), timestamp, str(lidar_path), "nuscenes_bin", cameras, gt,
-                     lidar2ego=lidar2ego, ego2global=ego2global, dataset=self.name)
+                     lidar2ego=lidar2ego, ego2global=ego2global, dataset=self.name, nsweeps=self.sweeps, sweeps=sweeps)
 
     def annotations_2d(self, frame_id: str) -> list[dict]:
         """The entry's ``cam_instances`` (projected GT boxes) of the selected cameras with a detection class."""
@@ -177,6 +192,43 @@ class NuScenesInfoAdapter:
             return direct
         prefixed = self.base / "samples" / channel / path
         return prefixed if prefixed.exists() else direct
+
+    def _sweep_entries(self, entry: dict, where: str) -> list[tuple[str, dict]]:
+        """``(key, sweep)`` of the entry's first ``sweeps - 1`` past sweeps, newest first: v2
+        ``lidar_sweeps`` or v1 ``sweeps`` (fewer when it lists fewer: the start of a scene, or an
+        info made with a smaller ``max_sweeps``)."""
+        if self.sweeps == 1:
+            return []
+        key = next((k for k in ("lidar_sweeps", "sweeps") if k in entry), None)
+        if key is None or not isinstance(entry[key], list) or not all(isinstance(sw, dict) for sw in entry[key]):
+            raise DataError(f"dataset.sweeps = {self.sweeps} needs the entry's past LiDAR sweeps, but it has no "
+                            "'lidar_sweeps' (v2) or 'sweeps' (v1) list of dicts", where=where,
+                            fix="set dataset.sweeps = 1, or re-create the info file with sweeps (mmdetection3d "
+                                "create_data.py nuscenes --max-sweeps 10)")
+        return [(key, sw) for sw in entry[key][: self.sweeps - 1]]
+
+    def _sweep_file(self, key: str, sweep: dict) -> Path:
+        """A sweep's point file under the info's folder: the path the info names, else its part from
+        ``samples/`` or ``sweeps/`` on (v1 infos name ``./data/nuscenes/sweeps/...``), else
+        ``sweeps/LIDAR_TOP/<name>`` or ``samples/LIDAR_TOP/<name>``; the first that exists (none: the
+        second, or ``sweeps/LIDAR_TOP/<name>``, for the error)."""
+        path = Path(str(sweep["lidar_points"]["lidar_path"] if key == "lidar_sweeps" else sweep["data_path"]))
+        if path.is_absolute():
+            return path
+        tail = [i for i, part in enumerate(path.parts) if part in ("samples", "sweeps")]
+        candidates = [self.base / path]
+        if tail:
+            candidates.append(self.base / Path(*path.parts[tail[-1]:]))
+        candidates += [self.base / folder / LIDAR_CHANNEL / path.name for folder in ("sweeps", "samples")]
+        return next((c for c in candidates if c.exists()), candidates[1])
+
+    def _sweeps(self, entry: dict, lidar2ego: np.ndarray, ego2global: np.ndarray, where: str) -> tuple[Sweep, ...]:
+        """The entry's past sweeps (module docstring); missing sweep files are one error naming them."""
+        entries = self._sweep_entries(entry, where)
+        paths = [self._sweep_file(key, sw) for key, sw in entries]
+        check_sweep_files(paths, "nuscenes_bin", self.sweeps, where)
+        return tuple(Sweep(str(path), *_sweep_pose(key, sw, lidar2ego, ego2global, f"{where} {key}[{i}]"))
+                     for i, ((key, sw), path) in enumerate(zip(entries, paths)))
 
     def _class_of(self, label: object, where: str) -> str | None:
         try:
@@ -279,6 +331,26 @@ def _find_info_file(root: Path, info_file: str) -> Path:
     return pkls[0]
 
 
+def _sweep_pose(key: str, sweep: dict, lidar2ego: np.ndarray, ego2global: np.ndarray,
+                where: str) -> tuple[int, np.ndarray]:
+    """``(timestamp us, sweep2lidar (4, 4))`` of one past sweep of a keyframe with poses ``lidar2ego``
+    / ``ego2global``: v2 through its own ``lidar_points.lidar2ego`` and ``ego2global`` (the inverse
+    of ``lidar2sensor`` when it has not both), timestamp in seconds; v1 ``sensor2lidar_rotation`` /
+    ``_translation`` (``p_lidar = R @ p + t``), timestamp in microseconds."""
+    if key == "sweeps":
+        T = np.eye(4)
+        T[:3, :3] = _matrix(sweep["sensor2lidar_rotation"], (3, 3), "sensor2lidar_rotation", where)
+        T[:3, 3] = _matrix(np.ravel(sweep["sensor2lidar_translation"])[None], (1, 3), "sensor2lidar_translation", where)[0]
+        return int(sweep["timestamp"]), T
+    points = sweep["lidar_points"]
+    if points.get("lidar2ego") is not None and sweep.get("ego2global") is not None:
+        T = sweep_to_keyframe(lidar2ego, ego2global, _matrix(points["lidar2ego"], (4, 4), "lidar2ego", where),
+                              _matrix(sweep["ego2global"], (4, 4), "ego2global", where))
+    else:
+        T = np.linalg.inv(_matrix(points["lidar2sensor"], (4, 4), "lidar2sensor", where))
+    return int(round(float(sweep["timestamp"]) * 1e6)), T
+
+
 def _velocity(value: object) -> np.ndarray:
     """(vx, vy) of an instance; NaN when the info has none."""
     v = np.full(2, np.nan) if value is None else np.asarray(value, dtype=np.float64).reshape(-1)
@@ -308,7 +380,7 @@ class NuScenesInfoConfig(DatasetConfig):
 
 
 def _build(c: NuScenesInfoConfig) -> NuScenesInfoAdapter:
-    return NuScenesInfoAdapter(c.root, c.info_file, c.cameras, c.max_frames)
+    return NuScenesInfoAdapter(c.root, c.info_file, c.cameras, c.max_frames, sweeps=c.sweeps)
 
 
 ADAPTER = AdapterKind("nuscenes-info", NuScenesInfoConfig, _build, NUSCENES_CATEGORIES)

@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 
 from labelfactory.data.frame import Camera, Frame, GTBoxes
+from labelfactory.data.sweeps import Sweep
 from labelfactory.errors import DataError
 from labelfactory.geometry.boxes import BOX_COLUMNS
 from labelfactory.schemas import FRAMES
@@ -39,6 +40,9 @@ def frame_to_row(frame: Frame, num_points: int) -> dict:
         "num_points": int(num_points),
         "lidar2ego": np.asarray(frame.lidar2ego, dtype=np.float64).reshape(-1).tolist(),
         "ego2global": np.asarray(frame.ego2global, dtype=np.float64).reshape(-1).tolist(),
+        "nsweeps": int(frame.nsweeps),
+        "sweeps": [{"lidar_path": _text_path(sw.lidar_path, "a past lidar sweep", frame.frame_id), "timestamp": sw.timestamp,
+                    "sweep2lidar": sw.sweep2lidar.reshape(-1).tolist()} for sw in frame.sweeps],
         "cameras": [
             {
                 "name": c.name,
@@ -103,6 +107,9 @@ def frame_from_row(row: dict) -> Frame:
         lidar2ego=np.asarray(row["lidar2ego"], dtype=np.float64).reshape(4, 4),
         ego2global=np.asarray(row["ego2global"], dtype=np.float64).reshape(4, 4),
         dataset=row["dataset"],
+        nsweeps=int(row.get("nsweeps") or 1),
+        sweeps=tuple(Sweep(sw["lidar_path"], sw["timestamp"], np.asarray(sw["sweep2lidar"], dtype=np.float64).reshape(4, 4))
+                     for sw in row.get("sweeps") or ()),
     )
 
 

@@ -35,7 +35,8 @@ def build(cfg: SyntheticConfig) -> NuScenesAdapter:
     if not _table_versions(root):
         _generate_synthetic(root, cfg.synth)
     _check_synth_params(root, cfg.synth)
-    return NuScenesAdapter(root, _pick_version(root, cfg.version), cfg.cameras, cfg.max_frames, name="synthetic")
+    return NuScenesAdapter(root, _pick_version(root, cfg.version), cfg.cameras, cfg.max_frames, name="synthetic",
+                           sweeps=cfg.sweeps)
 
 
 ADAPTER = AdapterKind("synthetic", SyntheticConfig, build, NUSCENES_CATEGORIES)
