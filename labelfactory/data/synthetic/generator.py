@@ -13,6 +13,7 @@ from labelfactory.data.synthetic.cameras import Rig, make_rig
 from labelfactory.data.synthetic.lidar import Parts, scan
 from labelfactory.data.synthetic.render import CameraRenderer
 from labelfactory.data.synthetic.scene import FrameState, SceneLayout, sample_scene, simulate
+from labelfactory.data.synthetic.sweeps import sweep_points
 from labelfactory.data.synthetic.writer import NuScenesWriter
 from labelfactory.errors import ConfigError
 
@@ -115,7 +116,7 @@ def iter_scenes(frames: int, scenes: int, seed: int) -> Iterator[tuple[int, Scen
 
 def generate(out_dir: str | Path, frames: int = 40, scenes: int = 4, seed: int = 0, width: int = 800,
              height: int = 450, version: str = "v1.0-synthetic",
-             progress: Callable[[int], None] | None = None) -> Path:
+             progress: Callable[[int], None] | None = None, lidar_sweeps: bool = False) -> Path:
     """Write a synthetic dataset in the official nuScenes v1.0 layout under ``out_dir``; returns it.
 
     ``frames`` keyframes (2 Hz) split over ``scenes`` scenes; images ``width`` x ``height``
@@ -123,7 +124,10 @@ def generate(out_dir: str | Path, frames: int = 40, scenes: int = 4, seed: int =
     byte-identical tables, point files and images. ``progress(n)`` is called with ``n = 1``
     after each frame. Raises :class:`~labelfactory.errors.ConfigError` on bad arguments.
     Layout: ``<out_dir>/<version>/*.json``, ``samples/LIDAR_TOP/*.pcd.bin`` (float32 x 5:
-    x, y, z, intensity, ring; LIDAR frame), ``samples/CAM_*/*.jpg``.
+    x, y, z, intensity, ring; LIDAR frame), ``samples/CAM_*/*.jpg``. ``lidar_sweeps``: also the 9
+    non-keyframe 20 Hz LiDAR sweeps between consecutive keyframes of a scene, moving actors moved
+    (``sweeps/LIDAR_TOP/*.pcd.bin``, :mod:`labelfactory.data.synthetic.sweeps`); off, the dataset is
+    the same byte for byte as without the option.
     """
     _check(frames, scenes, width, height, version)
     out = Path(out_dir)
@@ -134,7 +138,12 @@ def generate(out_dir: str | Path, frames: int = 40, scenes: int = 4, seed: int =
         assets = SceneAssets(layout)
         lit_ground = CameraRenderer.lit_ground(layout)
         writer.begin_scene(index, scene_description(layout, seed))
+        prev = None
         for state, rng in zip(simulate(layout), frame_rngs):
+            if lidar_sweeps and prev is not None:
+                for j, pose, sweep in sweep_points(layout, assets, rig, prev, state, seed, index):
+                    writer.add_sweep(state.index, j, pose, sweep)
+            prev = state
             points, counts, parts, part_ids = lidar_frame(layout, assets, state, rig, rng)
             images, visibility = camera_frame(layout, assets, state, rig, renderers, lit_ground, parts, part_ids)
             annotations = annotations_of(layout, state, counts, visibility)

@@ -97,13 +97,15 @@ class SceneLayout:
 class FrameState:
     """One keyframe of a scene: ``ego2global`` (4, 4), ``boxes`` (N, 7) GLOBAL boxes of all actors,
     ``moving`` (N,) bool (moved since the previous frame, or towards the next one for frame 0),
-    ``annotated`` (N,) bool (can be hit by the LiDAR: within :data:`MAX_RANGE`)."""
+    ``annotated`` (N,) bool (can be hit by the LiDAR: within :data:`MAX_RANGE`), ``arc`` (N,) the
+    actors' road positions ``s`` in metres (``boxes`` is :func:`actor_boxes` of them)."""
 
     index: int
     ego2global: np.ndarray
     boxes: np.ndarray
     moving: np.ndarray
     annotated: np.ndarray
+    arc: np.ndarray
 
 
 # ------------------------------------------------------------------------------------ sampling
@@ -364,6 +366,14 @@ def _step(layout: SceneLayout, s: np.ndarray, prev_boxes: np.ndarray, ego: tuple
         trying[revert] = False
 
 
+def in_lidar_range(ego2global: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(N,) bool: GLOBAL ``boxes`` (N, 7) the LiDAR of the ego at ``ego2global`` can hit (the nearest
+    possible surface point within :data:`MAX_RANGE`; +1 m covers the LiDAR's offset from the ego origin)."""
+    T, b = ego2global, boxes
+    dist = np.hypot(b[:, 0] - T[0, 3], b[:, 1] - T[1, 3]) - 0.5 * np.hypot(b[:, 3], b[:, 4])
+    return dist < MAX_RANGE + 1.0
+
+
 def simulate(layout: SceneLayout) -> list[FrameState]:
     """Step the scene through its keyframes; returns one :class:`FrameState` per keyframe."""
     s = layout.actors.s.copy()
@@ -381,7 +391,5 @@ def simulate(layout: SceneLayout) -> list[FrameState]:
     moved = np.vstack([first, steps])
     frames = []
     for k, (T, b) in enumerate(zip(poses, boxes)):
-        # nearest possible surface point vs. range; +1 m covers the lidar's offset from the ego origin
-        dist = np.hypot(b[:, 0] - T[0, 3], b[:, 1] - T[1, 3]) - 0.5 * np.hypot(b[:, 3], b[:, 4])
-        frames.append(FrameState(k, T, b, moved[k], dist < MAX_RANGE + 1.0))
+        frames.append(FrameState(k, T, b, moved[k], in_lidar_range(T, b), positions[k]))
     return frames

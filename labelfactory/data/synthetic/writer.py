@@ -3,7 +3,9 @@
 ``<root>/<version>/{category, attribute, visibility, instance, sensor, calibrated_sensor,
 ego_pose, log, scene, sample, sample_data, sample_annotation, map}.json`` with the official fields,
 ``<root>/samples/LIDAR_TOP/*.pcd.bin`` (float32 x 5: x, y, z, intensity, ring, LIDAR frame),
-``<root>/samples/CAM_*/*.jpg`` and ``<root>/maps/`` (one blank semantic-prior mask: the synthetic
+``<root>/samples/CAM_*/*.jpg``, optionally the non-keyframe 20 Hz LiDAR sweeps
+``<root>/sweeps/LIDAR_TOP/*.pcd.bin`` (``sample_data`` rows with ``is_key_frame = false``, chained
+by ``prev`` / ``next`` with the keyframes in time order) and ``<root>/maps/`` (one blank semantic-prior mask: the synthetic
 world has no map prior). Tokens are md5 hex digests of (seed, table, key), so the same seed gives
 the same tables byte for byte. Sensor files are written as frames come; the tables are written
 last, each atomically, so an interrupted run leaves no table folder that looks complete.
@@ -166,6 +168,23 @@ class NuScenesWriter:
             self.tracks.setdefault(ann["actor"], []).append(record)
             self.track_class[ann["actor"]] = ann["cls"]
             self.tables["sample_annotation"].append(record)
+
+    def add_sweep(self, k: int, j: int, ego2global: np.ndarray, points: np.ndarray) -> None:
+        """Non-keyframe LiDAR sweep ``j`` (1 .. 9) after keyframe ``k - 1`` of the current scene, 50 ms
+        apart; call it before :meth:`add_sample` of keyframe ``k``. ``points`` (P, 5) float32 LIDAR frame."""
+        ts = self.scene_start + (k - 1) * 500_000 + j * 50_000
+        filename = f"sweeps/{LIDAR}/{self.logfile}__{LIDAR}__{ts}.pcd.bin"
+        path = self.root / filename
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.ascontiguousarray(points, dtype=np.float32).tofile(path)
+        ego_token = self.token("ego_pose", self.scene_index, k, LIDAR, "sweep", j)
+        self.tables["ego_pose"].append({"token": ego_token, "timestamp": ts, "translation": ego2global[:3, 3].tolist(),
+                                        "rotation": matrix_to_quaternion(ego2global[:3, :3]).tolist()})
+        self.sample_data[LIDAR].append({
+            "token": self.token("sample_data", self.scene_index, k, LIDAR, "sweep", j),
+            "sample_token": self.token("sample", self.scene_index, k), "ego_pose_token": ego_token,
+            "calibrated_sensor_token": self.calib[LIDAR], "timestamp": ts, "fileformat": "pcd", "is_key_frame": False,
+            "height": 0, "width": 0, "filename": filename, "prev": "", "next": ""})
 
     def end_scene(self) -> None:
         _chain(self.samples)
