@@ -120,9 +120,13 @@ class Frame:
     sweeps: tuple[Sweep, ...] = ()
 
     def __post_init__(self) -> None:
-        if int(self.nsweeps) < 1 or len(self.sweeps) > int(self.nsweeps) - 1:
-            raise DataError(f"a frame of {self.nsweeps} sweep(s) cannot hold {len(self.sweeps)} past sweeps",
-                            where=f"frame {self.frame_id}", fix="set dataset.sweeps >= 1")
+        if int(self.nsweeps) < 1:
+            raise DataError(f"dataset.sweeps must be >= 1 (it counts the keyframe), got {self.nsweeps}",
+                            where=f"frame {self.frame_id}", fix="set dataset.sweeps = 1 (the keyframe alone) or more")
+        if len(self.sweeps) > int(self.nsweeps) - 1:
+            raise DataError(f"frame holds {len(self.sweeps)} past sweeps, dataset.sweeps = {self.nsweeps} allows "
+                            f"{int(self.nsweeps) - 1}", where=f"frame {self.frame_id}",
+                            fix="pass at most dataset.sweeps - 1 past sweeps (the newest) to the frame")
         object.__setattr__(self, "nsweeps", int(self.nsweeps))
         object.__setattr__(self, "sweeps", tuple(self.sweeps))
 

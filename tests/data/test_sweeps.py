@@ -3,6 +3,8 @@ the real calibration tables, carried through the frame index, and off (as before
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -12,10 +14,9 @@ from labelfactory.data.frame import load_points
 from labelfactory.data.nuscenes import NuScenesAdapter
 from labelfactory.data.rows import frame_from_row, frame_to_row, frames_table
 from labelfactory.data.sweeps import Sweep, accumulate, remove_close
-from labelfactory.errors import ConfigError
-from tests.data.data_fixture_paths import KITTI
+from labelfactory.errors import ConfigError, DataError
+from tests.data.data_fixture_paths import KITTI, NUSCENES_DEMO
 from tests.data.nuscenes_table_builder import build_tables
-from tests.data.data_fixture_paths import NUSCENES_DEMO
 from tests.data.sweep_tables import add_sweeps, devkit_multisweep
 
 
@@ -162,3 +163,12 @@ def test_ingest_records_the_sweeps_in_the_frame_index(swept, tmp_path):
     assert [s["lidar_path"] for s in row["sweeps"]] == [s.lidar_path for s in frame.sweeps]
     for a, b in zip(frame_from_row(row).points_and_lag(), frame.points_and_lag()):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_frame_refuses_a_sweep_count_below_one_or_more_past_sweeps_than_it_allows(swept):
+    frame = _adapter(swept, 4).load(swept.samples[1])
+    with pytest.raises(DataError, match="dataset.sweeps must be >= 1") as err:
+        replace(frame, nsweeps=0, sweeps=())
+    assert "dataset.sweeps = 1" in err.value.fix
+    with pytest.raises(DataError, match="frame holds 3 past sweeps, dataset.sweeps = 2 allows 1"):
+        replace(frame, nsweeps=2)
