@@ -101,9 +101,10 @@ def accumulate(key_points: np.ndarray, key_timestamp: int, sweeps: Sequence[Swee
 
 
 def check_sweep_files(paths: Iterable[str | Path], fmt: str, sweeps: int, where: str | Path) -> None:
-    """Raise one :class:`~labelfactory.errors.DataError` at ``where`` naming every missing past-sweep
-    file (the frame asked for ``sweeps`` sweeps, ``dataset.sweeps``); each present one gets
-    :func:`~labelfactory.data.checks.check_lidar_file` (whole point records)."""
+    """Raise one :class:`~labelfactory.errors.DataError` at ``where`` when past-sweep files are
+    missing: how many of them, the first three by path and ``dataset.sweeps`` (``sweeps``, what the
+    frame asked for); each present one gets :func:`~labelfactory.data.checks.check_lidar_file`
+    (whole point records)."""
     paths = [Path(p) for p in paths]
     missing = [str(p) for p in paths if not p.is_file()]
     if missing:
