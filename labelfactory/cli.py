@@ -212,6 +212,10 @@ def status(config: ConfigOpt = None, set_: SetOpt = None):
     console.print(table)
     for line in _failure_lines(runner.store, plans):
         console.print(f"failed: {line}", highlight=False, markup=False, soft_wrap=True)
+    from labelfactory.summary import dropped_lines
+
+    for line in dropped_lines(runner.store, plans):  # what stages dropped, per reason and class
+        console.print(line, highlight=False, markup=False, soft_wrap=True)
     for line in _holdout_lines(runner, plans):
         console.print(f"warning: {line}", highlight=False, markup=False, soft_wrap=True)
     stopped = runner.store.interrupted()

@@ -171,7 +171,7 @@ def _config_model() -> type[BaseModel]:
         "holdout": (HoldoutSection, HoldoutSection()),
     }
     for name, stage in all_stages().items():
-        fields[name] = (stage.config_type, stage.config_type())
+        fields[name] = (SerializeAsAny[stage.config_type], stage.config_type())  # a union section dumps its own keys
     return create_model("RunConfig", __config__=ConfigDict(extra="forbid"), **fields)
 
 
@@ -313,5 +313,5 @@ def canonical_hash(obj: Any) -> str:
 def stage_config_hash(cfg: BaseModel, stage_name: str, uses: tuple[str, ...]) -> str:
     """Cache-key hash of one stage: its own section plus the global sections it uses."""
     data = config_to_dict(cfg)
-    views = {u: getattr(getattr(cfg, u), "hash_view", lambda u=u: data[u])() for u in uses}
-    return canonical_hash({"stage": data[stage_name], "uses": views})
+    views = {u: getattr(getattr(cfg, u), "hash_view", lambda u=u: data[u])() for u in (stage_name, *uses)}
+    return canonical_hash({"stage": views.pop(stage_name), "uses": views})

@@ -2,7 +2,9 @@
 
 :func:`config_reference` renders a validated config as TOML text in which every section and key
 appears, keys whose value is None included (as a commented-out line, since TOML has no null),
-each preceded by its description as a ``#`` comment. The description of a field is its pydantic
+each preceded by its description as a ``#`` comment. A section with a ``reference_alternatives()``
+method (``{table: (choice, model)}``, e.g. the other backends' tables of ``[detect2d]``) also
+gets those tables, commented out, after its own. The description of a field is its pydantic
 ``description``, else the ``#:`` comment above its declaration (or its trailing ``# ...``
 comment) in the section class or a base class, else the ``name``: text item of the class
 docstring. The text parses back (``tomllib``) to the same config.
@@ -116,6 +118,11 @@ def _section(model: BaseModel, path: str, out: list[str]) -> None:
             out.append("")
             out.append(f"# {path}.{name}: {desc}")
         _section(value, f"{path}.{_key(name)}", out)
+    for name, (choice, value) in getattr(model, "reference_alternatives", dict)().items():
+        alt: list[str] = []  # a table the section holds under another choice: printed commented out
+        _section(value, f"{path}.{_key(name)}", alt)
+        out += ["", f"# with {choice} (set it, then uncomment the table):"]
+        out += [ln if not ln or ln.startswith("#") else f"# {ln}" for ln in alt[1:]]
 
 
 def _plain(value: Any) -> Any:

@@ -6,61 +6,27 @@ names to a 2D detector. ``detect2d.backend`` names a backend registered in
 :mod:`labelfactory.detectors` (:mod:`~labelfactory.detectors.registry`): ``hf`` (OWLv2 / OWL-ViT /
 Grounding DINO from a local folder), ``file`` (detections made elsewhere), ``simulated`` (the
 default: projected GT with an explicit noise model; shards carry ``labelfactory.simulated =
-"true"``) and ``dataset`` (the dataset's own 2D annotations, score 1.0). Each backend's options
-are the ``[detect2d.<backend>]`` sub-table.
+"true"``) and ``dataset`` (the dataset's own 2D annotations, score 1.0). The section is the
+selected backend's (:mod:`labelfactory.detectors.section`); its options are ``[detect2d.<backend>]``.
 
-All backends share the post-processing of :func:`labelfactory.detectors.base.finalize`: clip to
-the image, ``min_score``, per camera and class NMS at ``nms_iou`` (not for ``dataset``), and a
-deterministic order behind ``det_id = "<frame_id>:<camera>:<k>"``.
+All backends share the post-processing of :func:`labelfactory.detectors.base.finalize`: keep the
+prompted classes, clip to the image, ``min_score``, per camera and class NMS at ``nms_iou`` (not
+for ``dataset``), and a deterministic order behind ``det_id = "<frame_id>:<camera>:<k>"``. What it
+drops is counted per reason and class in each shard's ``labelfactory.dropped`` metadata.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import pyarrow as pa
-from pydantic import Field, create_model, model_validator
 
-from labelfactory.config import Section
 from labelfactory.detectors.base import Detector2D, finalize
 from labelfactory.detectors.registry import backends
+from labelfactory.detectors.section import Detect2DConfig
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import DETECTIONS_2D
-
-
-class Detect2DKeys(Section):
-    """The keys of the detect2d section every backend shares (the prompt keys are read by ``hf``)."""
-
-    #: a registered backend name (:data:`Detect2DConfig` narrows it to the registered names).
-    backend: str = "simulated"
-    #: per camera and class NMS IoU threshold (>= 1 disables NMS); unset: 0.5, but 1.0 (no NMS) for
-    #: the ``file`` backend, whose imported detections have had their detector's own NMS.
-    nms_iou: float | None = Field(None, ge=0.0, le=1.0)
-    #: detections scoring below this are dropped.
-    min_score: float = Field(0.1, ge=0.0, le=1.0)
-    #: OWL queries: one per (class, template); ``{name}`` is the humanised class name.
-    prompt_templates: list[str] = ["a photo of a {name}"]
-    #: Grounding DINO caption phrase per class, joined as "a car. a truck. ...".
-    caption_template: str = "a {name}"
-    #: class -> words used in prompts instead of the humanised class name (e.g. pedestrian: person).
-    prompt_names: dict[str, str] = {}
-
-    @model_validator(mode="after")
-    def _backend_nms_default(self):
-        if self.nms_iou is None:
-            self.nms_iou = 1.0 if self.backend == "file" else 0.5
-        return self
-
-
-#: The detect2d section: ``backend`` (a registered name) and one sub-table per backend with options.
-Detect2DConfig = create_model(
-    "Detect2DConfig",
-    __base__=Detect2DKeys,
-    __doc__="The detect2d section: ``backend`` picks a registered backend; ``[detect2d.<backend>]`` holds its options.",
-    backend=(Literal[tuple(backends())], "simulated"),
-    **{name: (b.config_type, b.config_type()) for name, b in backends().items() if b.config_type is not None},
-)
 
 
 def prompted_classes(config: Any) -> tuple[str, ...]:
@@ -78,8 +44,9 @@ def setup(cfg: Detect2DConfig, config: Any, artifacts: dict[str, Path]) -> Detec
 def run_frame(ctx: FrameContext[Detect2DConfig]) -> pa.Table:
     cfg = ctx.section
     detector: Detector2D = ctx.state if ctx.state is not None else setup(cfg, ctx.run_config, ctx.artifacts)
-    dets = detector.detect(ctx.frame)
-    dets = finalize(dets, ctx.frame, min_score=cfg.min_score, nms_iou=cfg.nms_iou if detector.apply_nms else None)
+    dets = finalize(detector.detect(ctx.frame), ctx.frame, min_score=cfg.min_score,
+                    nms_iou=cfg.nms_iou if detector.apply_nms else None, classes=detector.classes,
+                    count=ctx.count_dropped)
     return dets.to_table(ctx.frame_id, detector.name, detector.version)
 
 

@@ -15,7 +15,7 @@ from tests.distributed.pipeline import invoke
 
 _NOT_SET = re.compile(r"^# ([^ ]+) = \(not set\)$")
 #: top-level sections whose keys are not checked yet.
-UNCHECKED = ("detect2d",)  # detect2d: documented by the backend-union change
+UNCHECKED: tuple[str, ...] = ()
 
 
 def _key(line: str) -> str | None:

@@ -162,5 +162,5 @@ def test_prompt_names_are_classes_of_the_run_vocabulary():
 
     q = QuerySet.build(("Car", "Pedestrian"), ["a photo of a {name}"], {"Pedestrian": "person"}, KITTI)
     assert q.queries == ("a photo of a Car", "a photo of a person")
-    with pytest.raises(UnknownClassError, match="detect2d.prompt_names"):
+    with pytest.raises(UnknownClassError, match="detect2d.hf.prompt_names"):
         QuerySet.build(("Car",), ["a {name}"], {"pedestrian": "person"}, KITTI)

@@ -10,8 +10,10 @@
 
 Every backend implements :class:`~labelfactory.detectors.base.Detector2D` and returns a
 :class:`~labelfactory.detectors.base.Detections2D`; :func:`~labelfactory.detectors.base.finalize`
-applies clipping, the score floor, per camera and class NMS and the row order. A backend module
-registers itself with ``BACKEND = Backend(...)`` (:mod:`~labelfactory.detectors.registry`).
+keeps the prompted classes and applies clipping, the score floor, per camera and class NMS and
+the row order, counting what it drops. A backend module registers itself with ``BACKEND =
+Backend(...)`` (:mod:`~labelfactory.detectors.registry`; plugin modules too) and so contributes
+its section to the ``[detect2d]`` union (:mod:`~labelfactory.detectors.section`).
 """
 
 from labelfactory.detectors.base import Detections2D, Detector2D, finalize, stable_hash64

@@ -1,16 +1,18 @@
 """The 2D detection batch container, the backend protocol and the shared post-processing.
 
 Every backend returns a :class:`Detections2D` for one frame (all its cameras at once);
-:func:`finalize` then applies the stage-wide rules in one place: clip to the image, drop
-zero-area boxes, the score floor, per camera and class NMS, and a deterministic row order, so
-``det_id = "<frame_id>:<camera>:<k>"`` is stable across reruns.
+:func:`finalize` then applies the stage-wide rules in one place: keep the prompted classes, clip
+to the image, drop zero-area boxes, the score floor, per camera and class NMS, and a
+deterministic row order, so ``det_id = "<frame_id>:<camera>:<k>"`` is stable across reruns. What
+it drops it reports per reason and class (:data:`NOT_IN_SPLIT`, :data:`CLIPPED`, ``score<t``,
+:data:`NMS`) to a ``count(reason, class_name, n)`` callable, the stage's ``ctx.count_dropped``.
 """
 
 from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 import pyarrow as pa
@@ -106,17 +108,24 @@ def _strings(values, n: int, name: str) -> np.ndarray:
     return arr
 
 
+#: drop reasons of :func:`finalize`: a class in neither list of the split (not prompted), a box
+#: with no area inside its image, a box suppressed by the 2D NMS (the score floor is ``score<t``).
+NOT_IN_SPLIT, CLIPPED, NMS = "not in split", "clipped away", "nms"
+
+
 @runtime_checkable
 class Detector2D(Protocol):
     """A 2D detection backend, built once per shard by the stage's ``setup``.
 
     ``name`` / ``version`` go into the ``detector`` / ``detector_version`` columns.
-    ``apply_nms`` is False for backends whose boxes are distinct objects by construction (dataset
-    annotations), True otherwise.
+    ``classes``: the prompted classes it was built for (detections of other classes are dropped
+    and counted by :func:`finalize`). ``apply_nms`` is False for backends whose boxes are distinct
+    objects by construction (dataset annotations), True otherwise.
     """
 
     name: str
     version: str
+    classes: tuple[str, ...]
     apply_nms: bool
 
     def detect(self, frame: Frame) -> Detections2D:
@@ -124,19 +133,43 @@ class Detector2D(Protocol):
         ...
 
 
-def finalize(dets: Detections2D, frame: Frame, *, min_score: float, nms_iou: float | None) -> Detections2D:
+Count = Callable[[str, str, int], None]
+
+
+def _no_count(reason: str, class_name: str, n: int) -> None:
+    return None
+
+
+def _count_dropped(count: Count, reason: str, dets: Detections2D, keep: np.ndarray) -> None:
+    """Report the rows of ``dets`` not in ``keep`` (a bool mask) per class under ``reason``."""
+    names, n = np.unique(dets.class_names[~keep].astype(str), return_counts=True)
+    for name, k in zip(names.tolist(), n.tolist()):
+        count(reason, name, int(k))
+
+
+def finalize(dets: Detections2D, frame: Frame, *, min_score: float, nms_iou: float | None,
+             classes: tuple[str, ...] | None = None, count: Count = _no_count) -> Detections2D:
     """Apply the stage-wide post-processing to one frame's detections.
 
-    1. Non-finite boxes or scores raise :class:`DataError` (a backend bug or corrupt input).
-    2. Boxes are clipped to their camera's image, ``[0, width] x [0, height]``; boxes with zero
+    1. Detections of a class not in ``classes`` (the prompted classes; None: keep all) are dropped.
+    2. Non-finite boxes or scores raise :class:`DataError` (a backend bug or corrupt input).
+    3. Boxes are clipped to their camera's image, ``[0, width] x [0, height]``; boxes with zero
        area inside the image are dropped.
-    3. Detections with ``score < min_score`` are dropped.
-    4. Greedy NMS per (camera, class) at IoU ``nms_iou`` (skipped when None or >= 1).
-    5. Rows are ordered by camera (the frame's camera order), then score descending, then
+    4. Detections with ``score < min_score`` are dropped.
+    5. Greedy NMS per (camera, class) at IoU ``nms_iou`` (skipped when None or >= 1).
+    6. Rows are ordered by camera (the frame's camera order), then score descending, then
        ``x1, y1, x2, y2, class_name``, which makes ``det_id`` deterministic.
+
+    Every drop of steps 1 and 3-5 is reported as ``count(reason, class_name, n)``.
     """
     if not len(dets):
         return dets
+    if classes is not None:
+        wanted = np.isin(dets.class_names, np.asarray(classes, dtype=object))
+        _count_dropped(count, NOT_IN_SPLIT, dets, wanted)
+        dets = dets.select(wanted)
+        if not len(dets):
+            return dets
     where = f"frame {frame.frame_id}"
     if not (np.all(np.isfinite(dets.boxes)) and np.all(np.isfinite(dets.scores))):
         raise DataError("detector returned NaN/inf boxes or scores", where=where,
@@ -151,7 +184,10 @@ def finalize(dets: Detections2D, frame: Frame, *, min_score: float, nms_iou: flo
     boxes = dets.boxes.copy()
     boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0.0, size[:, :1])
     boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0.0, size[:, 1:])
-    keep = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1]) & (dets.scores >= min_score)
+    inside = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+    keep = inside & (dets.scores >= min_score)
+    _count_dropped(count, CLIPPED, dets, inside)
+    _count_dropped(count, f"score<{min_score:g}", dets, keep | ~inside)
     dets = Detections2D(dets.cameras, boxes, dets.scores, dets.class_names).select(keep)
     cam_idx = cam_idx[keep]
     if nms_iou is not None and nms_iou < 1.0 and len(dets):
@@ -161,6 +197,9 @@ def finalize(dets: Detections2D, frame: Frame, *, min_score: float, nms_iou: flo
         _, groups = np.unique(keys, return_inverse=True)
         kept = np.asarray(batched_nms_2d(dets.boxes, dets.scores, groups.reshape(-1).astype(np.int64), nms_iou),
                           dtype=np.int64)
+        survived = np.zeros(len(dets), dtype=bool)
+        survived[kept] = True
+        _count_dropped(count, NMS, dets, survived)
         dets, cam_idx = dets.select(kept), cam_idx[kept]
     order = np.lexsort((dets.class_names.astype(str), dets.boxes[:, 3], dets.boxes[:, 2], dets.boxes[:, 1],
                         dets.boxes[:, 0], -dets.scores, cam_idx))

@@ -19,10 +19,9 @@ from labelfactory.errors import DataError
 _KEYS = ("camera", "x1", "y1", "x2", "y2", "class_name")
 
 
-def annotations_to_detections(annotations: list[dict], classes: tuple[str, ...], where: str,
-                              vocabulary: Vocabulary = NUSCENES) -> Detections2D:
-    """Validate adapter annotations (classes of ``vocabulary``) and keep those of ``classes``.
-    ``where`` names the frame."""
+def annotations_to_detections(annotations: list[dict], where: str, vocabulary: Vocabulary = NUSCENES) -> Detections2D:
+    """Validate adapter annotations (classes of ``vocabulary``), all of them; ``finalize`` keeps
+    (and counts the rest of) the prompted classes. ``where`` names the frame."""
     if not annotations:
         return Detections2D.empty()
     for k, ann in enumerate(annotations):
@@ -40,9 +39,8 @@ def annotations_to_detections(annotations: list[dict], classes: tuple[str, ...],
                         f"(first: #{k} {boxes[k].tolist()})",
                         where=where, fix="fix the dataset's 2D boxes (x2 > x1, y2 > y1) or drop the frame")
     cls = np.array([a["class_name"] for a in annotations], dtype=object)
-    keep = np.isin(cls, np.asarray(classes, dtype=object))
     cams = np.array([a["camera"] for a in annotations], dtype=object)
-    return Detections2D(cams[keep], boxes[keep], np.ones(int(keep.sum())), cls[keep])
+    return Detections2D(cams, boxes, np.ones(len(annotations)), cls)
 
 
 class DatasetDetector:
@@ -59,7 +57,7 @@ class DatasetDetector:
 
     def detect(self, frame: Frame) -> Detections2D:
         where = f"frame {frame.frame_id} (dataset {getattr(self.adapter, 'name', '?')} 2D annotations)"
-        return annotations_to_detections(self.adapter.annotations_2d(frame.frame_id), self.classes, where, self.vocabulary)
+        return annotations_to_detections(self.adapter.annotations_2d(frame.frame_id), where, self.vocabulary)
 
 
 def metadata(dataset_kind: str) -> dict[str, str]:

@@ -220,7 +220,7 @@ class FileDetector:
                 raise DataError(f"frame {frame.frame_id} {cam.name}: {int(outside.sum())} boxes lie entirely outside "
                                 f"the {cam.width}x{cam.height} image (first {dets.boxes[outside][0].tolist()})",
                                 where=where, fix="check the image map (wrong camera?) and the box pixel units")
-            parts.append(dets.select(np.isin(dets.class_names, np.asarray(self.classes, dtype=object))))
+            parts.append(dets)
         other = sorted(set(frame_groups) - {c.name for c in frame.cameras})
         by_case = {c.name.lower(): c.name for c in frame.cameras}
         renamed = [(o, by_case[o.lower()]) for o in other if o.lower() in by_case]
@@ -308,4 +308,5 @@ def external_inputs(section) -> list[str]:
     return [p for p in (section.file.path, section.file.image_map) if p]
 
 
-BACKEND = Backend("file", _build, lambda section: metadata(section.file), FileConfig, external_inputs)
+#: imported detections have had their detector's own NMS: none here unless detect2d.nms_iou is set.
+BACKEND = Backend("file", _build, lambda section: metadata(section.file), FileConfig, external_inputs, nms_iou=1.0)

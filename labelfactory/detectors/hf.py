@@ -63,6 +63,12 @@ class HFConfig(BaseModel):
     batch_size: int = Field(6, ge=1, description="camera images per forward pass")
     #: "cpu", "cuda", "cuda:N" or "auto" (CUDA when present); not "cpu": the stage asks for a GPU worker.
     device: str = "cpu"
+    #: OWL queries: one per (class, template); `{name}` is the humanised class name.
+    prompt_templates: list[str] = ["a photo of a {name}"]
+    #: Grounding DINO caption phrase per class, joined as "a car. a truck. ...".
+    caption_template: str = "a {name}"
+    #: class -> words used in prompts instead of the humanised class name (e.g. pedestrian: person).
+    prompt_names: dict[str, str] = {}
 
 
 def _import_transformers():
@@ -135,11 +141,11 @@ class HFDetector:
 
     apply_nms = True
 
-    def __init__(self, cfg: HFConfig, classes: tuple[str, ...], templates: list[str], caption_template: str,
-                 names: dict[str, str] | None = None, vocabulary: Vocabulary = NUSCENES):
+    def __init__(self, cfg: HFConfig, classes: tuple[str, ...], vocabulary: Vocabulary = NUSCENES):
         torch, transformers = _import_transformers()
         self.torch = torch
         self.cfg = cfg
+        self.classes = tuple(classes)
         path, self.model_type, _ = resolve_model(cfg)
         self.name = f"hf:{self.model_type}"
         self.version = model_version(path)
@@ -154,10 +160,10 @@ class HFDetector:
             raise ConfigError(f"cannot load the model from {path}: {exc}", where="detect2d.hf.model_path",
                               fix=GET_WEIGHTS_FIX) from None
         if self.model_type == "grounding-dino":
-            self.caption = Caption.build(tuple(classes), caption_template, names, vocabulary)
+            self.caption = Caption.build(self.classes, cfg.caption_template, cfg.prompt_names, vocabulary)
             self._positive_map = self._caption_positive_map()
         else:
-            self.queries = QuerySet.build(tuple(classes), templates, names, vocabulary)
+            self.queries = QuerySet.build(self.classes, cfg.prompt_templates, cfg.prompt_names, vocabulary)
             self._check_query_lengths()
 
     # -- prompts -------------------------------------------------------------------------------
@@ -170,7 +176,7 @@ class HFDetector:
             n = len(tok(q).input_ids)
             if n > limit:
                 raise ConfigError(f"prompt {q!r} is {n} tokens; the model's text encoder takes {limit}",
-                                  where="detect2d.prompt_templates", fix="use a shorter template or prompt name")
+                                  where="detect2d.hf.prompt_templates", fix="use a shorter template or prompt name")
 
     def _caption_positive_map(self) -> np.ndarray:
         """(C, T) bool: which caption tokens belong to each class name."""
@@ -178,7 +184,7 @@ class HFDetector:
         limit = int(self.model.config.max_text_len)
         if len(enc.input_ids) > limit:
             raise ConfigError(f"caption is {len(enc.input_ids)} tokens; the model takes {limit}",
-                              where="detect2d.caption_template", fix="use a shorter caption template or fewer classes")
+                              where="detect2d.hf.caption_template", fix="use a shorter caption template or fewer classes")
         offsets = np.asarray(enc["offset_mapping"], dtype=np.int64).reshape(-1, 2)
         special = offsets[:, 1] <= offsets[:, 0]
         pos = np.zeros((len(self.caption.classes), len(offsets)), dtype=bool)
@@ -186,7 +192,7 @@ class HFDetector:
             pos[c] = (offsets[:, 0] >= start) & (offsets[:, 1] <= end) & ~special
             if not pos[c].any():
                 raise ConfigError(f"class {self.caption.classes[c]!r} has no token in the caption", where="detect2d",
-                                  fix="check detect2d.prompt_names / caption_template")
+                                  fix="check detect2d.hf.prompt_names / caption_template")
         return pos
 
     # -- detection -----------------------------------------------------------------------------
@@ -257,8 +263,7 @@ def metadata(cfg: HFConfig) -> dict[str, str]:
 
 
 def _build(section, classes: tuple[str, ...], config) -> HFDetector:
-    return HFDetector(section.hf, classes, section.prompt_templates, section.caption_template, section.prompt_names,
-                      config.classes.vocabulary_obj())
+    return HFDetector(section.hf, classes, config.classes.vocabulary_obj())
 
 
 def external_inputs(section) -> list[str]:
@@ -273,4 +278,5 @@ def resources(section) -> dict[str, float]:
     return gpu_resources(section.hf.device)
 
 
-BACKEND = Backend("hf", _build, lambda section: metadata(section.hf), HFConfig, external_inputs, resources)
+BACKEND = Backend("hf", _build, lambda section: metadata(section.hf), HFConfig, external_inputs, resources,
+                  moved_keys=("prompt_templates", "caption_template", "prompt_names"))

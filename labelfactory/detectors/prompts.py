@@ -37,7 +37,7 @@ def display_names(classes: tuple[str, ...], names: dict[str, str] | None = None,
     be classes of ``vocabulary`` (the run's)."""
     names = dict(names or {})
     for cls in names:
-        vocabulary.check(cls, where="detect2d.prompt_names")
+        vocabulary.check(cls, where="detect2d.hf.prompt_names")
     return {cls: (names.get(cls) or humanize(cls)).strip() for cls in classes}
 
 
@@ -54,13 +54,13 @@ class QuerySet:
         if not classes:
             raise ConfigError("no classes to prompt for", where="classes", fix="list at least one class in the split")
         if not templates:
-            raise ConfigError("no prompt templates", where="detect2d.prompt_templates",
+            raise ConfigError("no prompt templates", where="detect2d.hf.prompt_templates",
                               fix="give at least one template, e.g. ['a photo of a {name}']")
         words = display_names(classes, names, vocabulary)
         queries, owners = [], []
         for c in classes:
             for t in templates:
-                queries.append(check_template(t, "detect2d.prompt_templates").replace(NAME_FIELD, words[c]))
+                queries.append(check_template(t, "detect2d.hf.prompt_templates").replace(NAME_FIELD, words[c]))
                 owners.append(c)
         return cls(tuple(queries), tuple(owners))
 
@@ -80,7 +80,7 @@ class Caption:
         case (Grounding DINO's BERT tokenizer is uncased)."""
         if not classes:
             raise ConfigError("no classes to prompt for", where="classes", fix="list at least one class in the split")
-        check_template(template, "detect2d.caption_template")
+        check_template(template, "detect2d.hf.caption_template")
         words = display_names(classes, names, vocabulary)
         prefix, suffix = template.lower().split(NAME_FIELD)
         text, spans = "", []
@@ -88,7 +88,7 @@ class Caption:
             name = words[c].lower()
             if "." in name:
                 raise ConfigError(f"prompt name {name!r} contains '.', the Grounding DINO phrase separator",
-                                  where="detect2d.prompt_names", fix="remove the dot from the name")
+                                  where="detect2d.hf.prompt_names", fix="remove the dot from the name")
             start = len(text) + len(prefix)
             spans.append((start, start + len(name)))
             text += f"{prefix}{name}{suffix}. "

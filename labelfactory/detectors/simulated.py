@@ -81,23 +81,31 @@ class SimulatedConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
+    #: seed of the noise draws (each camera of each frame draws from its own stream of it).
     seed: int = 0
     miss_base: float = Field(0.05, ge=0.0, le=1.0, description="miss probability of an easy object")
     occlusion_weight: float = Field(2.5, ge=0.0, description="difficulty of a fully occluded object")
     distance_weight: float = Field(1.0, ge=0.0, description="difficulty at distance_ref_m")
+    #: metres at which distance adds ``distance_weight`` to the difficulty.
     distance_ref_m: float = Field(60.0, gt=0.0)
     small_weight: float = Field(0.7, ge=0.0, description="difficulty per halving of size below small_ref_px")
     small_ref_px: float = Field(32.0, gt=0.0, description="sqrt(area) below which objects get harder")
     jitter: float = Field(0.05, ge=0.0, description="edge noise std as a fraction of the box extent")
+    #: probability a detection takes a confusable class (:data:`CONFUSABLE`) instead of its own.
     confusion_rate: float = Field(0.05, ge=0.0, le=1.0)
     score_easy: float = Field(0.8, gt=0.0, lt=1.0, description="mean score of an easy object")
     score_hard: float = Field(0.3, gt=0.0, lt=1.0, description="mean score as difficulty grows")
     score_concentration: float = Field(12.0, gt=0.0, description="Beta concentration a + b")
     fp_per_image: float = Field(1.5, ge=0.0, description="mean false positives per camera image")
+    #: fraction of the false positives placed near a real object (parts, duplicates, neighbours).
     fp_near_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    #: smallest sqrt(area) of a background false positive, pixels.
     fp_min_px: float = Field(12.0, gt=0.0)
+    #: largest sqrt(area) of a background false positive, as a fraction of min(image width, height).
     fp_max_frac: float = Field(0.3, gt=0.0, le=1.0)
+    #: false-positive scores ~ Beta(fp_score_a, fp_score_b): its a.
     fp_score_a: float = Field(2.0, gt=0.0)
+    #: false-positive scores ~ Beta(fp_score_a, fp_score_b): its b.
     fp_score_b: float = Field(8.0, gt=0.0)
 
     @classmethod

@@ -19,6 +19,7 @@ touches the store, the executor or global state.
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Generic, Iterator, Literal, TypeVar
@@ -45,8 +46,20 @@ class _RunConfigView:
         return self.run_config.classes.split_obj()
 
 
+class _DropCounter:
+    """``count_dropped(reason, class_name, n)``: report ``n`` rows of ``class_name`` that the stage
+    dropped for ``reason`` (e.g. "nms", "score<0.1"). The runtime sums them over the shard's
+    finished frames into the shard's ``labelfactory.dropped`` metadata: ``{reason: {class: n}}``."""
+
+    dropped: Counter
+
+    def count_dropped(self, reason: str, class_name: str, n: int = 1) -> None:
+        if n:
+            self.dropped[(str(reason), str(class_name))] += int(n)
+
+
 @dataclass
-class FrameContext(_RunConfigView, Generic[C]):
+class FrameContext(_RunConfigView, _DropCounter, Generic[C]):
     """Everything a source or map stage may read for one frame.
 
     ``section``: the stage's own config section (``[<stage>]``). ``run_config``: the whole run
@@ -55,6 +68,7 @@ class FrameContext(_RunConfigView, Generic[C]):
     via ``frame.points()``). ``inputs``: for each upstream sharded stage, that stage's rows of this
     frame (a ``pa.Table``, possibly empty). ``artifacts``: for each upstream *fit* stage, its
     artifact directory. ``state``: whatever ``Stage.setup`` returned for this task.
+    ``count_dropped(reason, class_name, n)``: rows dropped on the way, for the shard metadata.
     """
 
     frame_id: str
@@ -64,10 +78,11 @@ class FrameContext(_RunConfigView, Generic[C]):
     inputs: dict[str, pa.Table]
     artifacts: dict[str, Path]
     state: Any = None
+    dropped: Counter = field(default_factory=Counter)
 
 
 @dataclass
-class SceneContext(_RunConfigView, Generic[C]):
+class SceneContext(_RunConfigView, _DropCounter, Generic[C]):
     """Everything a scene stage may read for one scene: ``frames`` in time order (timestamp, then
     frame id), ``inputs`` each upstream sharded stage's rows of all those frames; the rest as in
     :class:`FrameContext`."""
@@ -79,6 +94,7 @@ class SceneContext(_RunConfigView, Generic[C]):
     inputs: dict[str, pa.Table]
     artifacts: dict[str, Path]
     state: Any = None
+    dropped: Counter = field(default_factory=Counter)
 
 
 @dataclass
@@ -112,7 +128,8 @@ class Stage:
     ``resources_for(cfg)``: those that depend on the stage's section (a torch stage asks for a GPU
     unless its device is the CPU); a task asks for both (:meth:`resources_of`).
     ``shard_metadata(cfg)``: extra key/values stored in each shard's schema metadata (e.g.
-    ``simulated: true`` for simulated detections). ``external_inputs(cfg)``: files or folders
+    ``simulated: true`` for simulated detections); what the stage counted with
+    ``ctx.count_dropped`` is stored next to them. ``external_inputs(cfg)``: files or folders
     outside the run that the config points at (imported detections, model weights); their
     content fingerprints join the cache key, so replacing a file under the same path recomputes.
     """

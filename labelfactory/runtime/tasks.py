@@ -7,8 +7,10 @@ writes its own shard and record through the :class:`~labelfactory.store.run.RunS
 
 from __future__ import annotations
 
+import json
 import time
 import traceback
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -22,6 +24,8 @@ from labelfactory.store.run import RunStore
 from labelfactory.store.shards import read_shard
 
 STAGE_META = "labelfactory.stage"
+#: shard metadata: JSON ``{reason: {class: n}}`` of the rows the stage dropped (``ctx.count_dropped``).
+DROPPED_META = "labelfactory.dropped"
 
 
 @dataclass
@@ -109,31 +113,36 @@ def _failure(exc: Exception) -> tuple[str, str | None]:
     return f"{exc!r}\n{traceback.format_exc(limit=6)}", None
 
 
-def _run_frames(stage: Stage, task: ShardTask, load_frame, make_ctx, failed: list[dict]) -> list[pa.Table]:
+def _run_frames(stage: Stage, task: ShardTask, load_frame, make_ctx, failed: list[dict],
+                dropped: Counter) -> list[pa.Table]:
     """Source and map stages: ``run_frame`` per frame; with ``on_error=skip`` a failing frame is
-    recorded in ``failed`` and the rest go on."""
+    recorded in ``failed`` and the rest go on. Drops of finished frames are added to ``dropped``."""
     tables: list[pa.Table] = []
     for frame_id in task.frames:
         try:
-            out = stage.run_frame(FrameContext(frame_id=frame_id, frame=load_frame(frame_id), **make_ctx([frame_id])))
+            ctx = FrameContext(frame_id=frame_id, frame=load_frame(frame_id), **make_ctx([frame_id]))
+            out = stage.run_frame(ctx)
             if out is None:
                 raise StageError(f"stage {stage.name} returned no table", where=f"frame {frame_id}")
             tables.append(out)
+            dropped.update(ctx.dropped)
         except Exception as exc:  # noqa: BLE001 - recorded or re-raised with context
             _fail(stage, task, exc, frame_id, failed)
     return tables
 
 
-def _run_scene(stage: Stage, task: ShardTask, load_frame, make_ctx, failed: list[dict]) -> list[pa.Table]:
+def _run_scene(stage: Stage, task: ShardTask, load_frame, make_ctx, failed: list[dict],
+               dropped: Counter) -> list[pa.Table]:
     """Scene stages: one ``run_scene`` over all frames of the scene; a failure fails them all."""
     if not task.frames:
         return []
     try:
         frames = [load_frame(f) for f in task.frames]
-        out = stage.run_scene(SceneContext(scene_id=frames[0].scene_id or frames[0].frame_id, frames=frames,
-                                           **make_ctx(task.frames)))
+        ctx = SceneContext(scene_id=frames[0].scene_id or frames[0].frame_id, frames=frames, **make_ctx(task.frames))
+        out = stage.run_scene(ctx)
         if out is None:
             raise StageError(f"stage {stage.name} returned no table", where=f"scene {task.shard}")
+        dropped.update(ctx.dropped)
         return [out]
     except Exception as exc:  # noqa: BLE001 - recorded or re-raised with context
         _fail(stage, task, exc, task.frames[0], failed, every=task.frames)
@@ -154,6 +163,14 @@ def _fail(stage: Stage, task: ShardTask, exc: Exception, frame_id: str, failed: 
         frame_id=frame_id,
         error=type(exc).__name__,
     ) from None
+
+
+def dropped_json(dropped: Counter) -> str:
+    """``{(reason, class): n}`` as the JSON of :data:`DROPPED_META`: ``{reason: {class: n}}``, sorted."""
+    nested: dict[str, dict[str, int]] = {}
+    for (reason, cls), n in sorted(dropped.items()):
+        nested.setdefault(reason, {})[cls] = n
+    return json.dumps(nested, sort_keys=True)
 
 
 RUNNERS = {"source": _run_frames, "map": _run_frames, "scene": _run_scene}
@@ -181,7 +198,8 @@ def execute_shard(task: ShardTask) -> dict:
                 "inputs": {name: _rows_of(t, frame_ids) for name, t in upstream.items()}}
 
     failed: list[dict] = list(task.excluded)
-    tables = RUNNERS[stage.kind](stage, task, load_frame, make_ctx, failed)
+    dropped: Counter = Counter()
+    tables = RUNNERS[stage.kind](stage, task, load_frame, make_ctx, failed, dropped)
     table = pa.concat_tables([t.cast(stage.schema) if t.schema != stage.schema else t for t in tables]) if tables else stage.schema.empty_table()
     meta = {
         STAGE_META: stage.name,
@@ -191,6 +209,8 @@ def execute_shard(task: ShardTask) -> dict:
     }
     if stage.shard_metadata is not None:
         meta.update({f"labelfactory.{k}": str(v) for k, v in stage.shard_metadata(stage_cfg).items()})
+    if dropped:
+        meta[DROPPED_META] = dropped_json(dropped)
     record = ShardRecord(stage=stage.name, shard=task.shard, key=ShardKey(**task.key), frames=list(task.frames),
                          rows=0, file="", sha256="", failed=failed, seconds=time.time() - t0)
     RunStore(task.run_dir).write_shard(stage.name, task.shard, table, stage.schema, meta, record)

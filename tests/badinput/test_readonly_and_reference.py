@@ -38,7 +38,7 @@ def test_config_prints_every_key_with_its_description_and_parses_back():
     lines = text.splitlines()
     for dotted in UNSET:
         section, key = dotted.rsplit(".", 1)
-        start = lines.index(f"[{section}]")
+        start = next(i for i, ln in enumerate(lines) if ln in (f"[{section}]", f"# [{section}]"))  # or another backend's
         at = next(i for i in range(start + 1, len(lines)) if lines[i] == f"# {key} = (not set)")
         assert lines[at - 1].startswith("# ") and len(lines[at - 1]) > 10, f"{dotted} has no description"
     for section in ("run", "classes", "holdout"):

@@ -99,8 +99,8 @@ class CannedModel:
 ])
 def test_owl_boxes_scale_to_the_original_image_and_labels_map_to_classes(tiny_models, image_frame, model_type, expected):
     classes = ("car", "bus", "traffic_cone")
-    det = HFDetector(HFConfig(model_path=str(tiny_models[model_type]), box_threshold=0.3), classes,
-                     ["a photo of a {name}", "a {name}"], "a {name}")
+    det = HFDetector(HFConfig(model_path=str(tiny_models[model_type]), box_threshold=0.3,
+                              prompt_templates=["a photo of a {name}", "a {name}"]), classes)
     assert det.queries.queries[2:4] == ("a photo of a bus", "a bus")
     logits = np.full((2, 6), -10.0)
     logits[0, 3] = 2.0  # patch box 0 matches query 3 = "a bus"
@@ -112,8 +112,8 @@ def test_owl_boxes_scale_to_the_original_image_and_labels_map_to_classes(tiny_mo
 
 
 def test_nms_is_per_camera_and_class(tiny_models, image_frame):
-    det = HFDetector(HFConfig(model_path=str(tiny_models["owlvit"]), box_threshold=0.3), ("car", "bus"),
-                     ["a {name}"], "a {name}")
+    det = HFDetector(HFConfig(model_path=str(tiny_models["owlvit"]), box_threshold=0.3, prompt_templates=["a {name}"]),
+                     ("car", "bus"))
     logits = np.full((3, 2), -10.0)
     logits[0, 0], logits[1, 0], logits[2, 1] = 2.0, 1.0, 1.5  # car, a shifted car, a bus on the first car
     det.model = CannedModel(logits, [[0.5, 0.5, 0.4, 0.4], [0.52, 0.5, 0.4, 0.4], [0.5, 0.5, 0.4, 0.4]])
@@ -128,8 +128,8 @@ def test_nms_is_per_camera_and_class(tiny_models, image_frame):
 
 def test_grounding_dino_tokens_map_to_classes(tiny_models, image_frame):
     classes = ("car", "truck", "traffic_cone")
-    det = HFDetector(HFConfig(model_path=str(tiny_models["grounding-dino"]), box_threshold=0.3, text_threshold=0.25),
-                     classes, ["unused {name}"], "a {name}")
+    det = HFDetector(HFConfig(model_path=str(tiny_models["grounding-dino"]), box_threshold=0.3, text_threshold=0.25,
+                              prompt_templates=["unused {name}"]), classes)
     assert det.caption.text == "a car. a truck. a traffic cone."
     tok = det.processor.tokenizer
     ids = tok(det.caption.text).input_ids
@@ -160,14 +160,14 @@ def test_missing_model_path_says_how_to_get_weights(image_frame):
 def test_model_type_is_read_from_config_json(tiny_models, tmp_path):
     cfg = HFConfig(model_path=str(tiny_models["owlvit"]), model_type="owlv2")
     with pytest.raises(ConfigError, match="holds a 'owlvit' model"):
-        HFDetector(cfg, ("car",), ["a {name}"], "a {name}")
+        HFDetector(cfg, ("car",))
     bad = tmp_path / "not_a_detector"
     shutil.copytree(tiny_models["owlv2"], bad)
     (bad / "config.json").write_text(json.dumps({"model_type": "bert"}))
     with pytest.raises(ConfigError, match="not a supported"):
-        HFDetector(HFConfig(model_path=str(bad)), ("car",), ["a {name}"], "a {name}")
+        HFDetector(HFConfig(model_path=str(bad)), ("car",))
     with pytest.raises(ConfigError, match="no config.json"):
-        HFDetector(HFConfig(model_path=str(tmp_path)), ("car",), ["a {name}"], "a {name}")
+        HFDetector(HFConfig(model_path=str(tmp_path)), ("car",))
 
 
 def test_image_errors_name_the_file(tiny_models, image_frame, tmp_path):
@@ -188,23 +188,22 @@ def test_image_errors_name_the_file(tiny_models, image_frame, tmp_path):
 
 def test_overlong_prompt_is_refused_not_truncated(tiny_models):
     long_template = "a blurry distant photo of a {name} on the road"  # > 32 byte tokens
-    with pytest.raises(ConfigError, match="detect2d.prompt_templates"):
-        HFDetector(HFConfig(model_path=str(tiny_models["owlv2"])), ("construction_vehicle",), [long_template], "a {name}")
+    with pytest.raises(ConfigError, match="detect2d.hf.prompt_templates"):
+        HFDetector(HFConfig(model_path=str(tiny_models["owlv2"]), prompt_templates=[long_template]), ("construction_vehicle",))
 
 
 def test_bad_template_and_unknown_prompt_name(tiny_models):
     from labelfactory.errors import UnknownClassError
 
     with pytest.raises(ConfigError, match=r"\{name\}"):
-        HFDetector(HFConfig(model_path=str(tiny_models["owlv2"])), ("car",), ["a photo"], "a {name}")
+        HFDetector(HFConfig(model_path=str(tiny_models["owlv2"]), prompt_templates=["a photo"]), ("car",))
     with pytest.raises(UnknownClassError, match="'pedestrians'"):
-        HFDetector(HFConfig(model_path=str(tiny_models["owlv2"])), ("car",), ["a {name}"], "a {name}",
-                   {"pedestrians": "person"})
+        HFDetector(HFConfig(model_path=str(tiny_models["owlv2"]), prompt_names={"pedestrians": "person"}), ("car",))
 
 
 def test_prompt_names_override_humanised_names(tiny_models):
-    det = HFDetector(HFConfig(model_path=str(tiny_models["grounding-dino"])), ("pedestrian", "traffic_cone"),
-                     ["a {name}"], "a {name}", {"pedestrian": "person"})
+    det = HFDetector(HFConfig(model_path=str(tiny_models["grounding-dino"]), prompt_names={"pedestrian": "person"}),
+                     ("pedestrian", "traffic_cone"))
     assert det.caption.text == "a person. a traffic cone."
 
 

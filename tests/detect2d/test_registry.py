@@ -12,6 +12,7 @@ from labelfactory.data.adapters import AdapterKind, DatasetConfig, adapter_kinds
 from labelfactory.detectors.file import FileConfig
 from labelfactory.detectors.hf import HFConfig
 from labelfactory.detectors.registry import Backend, backends
+from labelfactory.detectors.section import section_type
 from labelfactory.detectors.simulated import SimulatedConfig
 from labelfactory.registry import collect
 from labelfactory.stages.detect2d import Detect2DConfig, external_inputs
@@ -23,8 +24,11 @@ def test_every_backend_module_registers_and_the_section_follows():
     assert {n: b.config_type for n, b in found.items()} == {"dataset": None, "file": FileConfig, "hf": HFConfig,
                                                               "simulated": SimulatedConfig}
     for name, b in found.items():
-        if b.config_type is not None:
-            assert Detect2DConfig.model_fields[name].annotation is b.config_type
+        section = section_type(name)
+        assert issubclass(section, Detect2DConfig) and type(Detect2DConfig(backend=name)) is section
+        assert section.model_fields["backend"].default == name
+        assert (section.model_fields[name].annotation if name in section.model_fields else None) is b.config_type
+        assert set(section.model_fields) - {"backend", "nms_iou", "min_score"} <= {name}  # no other backend's table
     with pytest.raises(pydantic.ValidationError, match="'dataset', 'file', 'hf' or 'simulated'"):
         Detect2DConfig(backend="yolo")
 
