@@ -10,8 +10,10 @@ pseudo labels.
 from __future__ import annotations
 
 import json
+import tomllib
 
 import numpy as np
+import tomli_w
 
 from labelfactory.classes import KITTI
 from labelfactory.config import load_config
@@ -25,9 +27,12 @@ UNSEEN = ["Cyclist", "Van", "Truck"]
 
 def test_kitti_vocabulary_runs_through_fuse(tmp_path, monkeypatch):
     monkeypatch.chdir(REPO)
-    cfg = load_config(REPO / "configs" / "examples" / "kitti.toml", [
+    example = tomllib.loads((REPO / "configs" / "examples" / "kitti.toml").read_text())
+    example["detect2d"] = {"min_score": example["detect2d"]["min_score"], "backend": "dataset"}  # not its file table
+    (tmp_path / "kitti.toml").write_text(tomli_w.dumps(example))
+    cfg = load_config(tmp_path / "kitti.toml", [
         f'run.dir="{tmp_path / "run"}"', 'classes.vocabulary="kitti"', f"classes.seen={json.dumps(SEEN)}",
-        f"classes.unseen={json.dumps(UNSEEN)}", 'detect2d.backend="dataset"',
+        f"classes.unseen={json.dumps(UNSEEN)}",
     ])
     runner = Runner(cfg)
     try:
