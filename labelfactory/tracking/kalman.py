@@ -8,7 +8,8 @@ zero velocity of standard deviation ``init_speed_std`` (m/s).
 
 :func:`smooth` runs the filter forward over a time series (``None`` = no measurement at that time:
 predict only) and the RTS pass backward; it returns the smoothed means and covariances at every
-time, so gap frames get interpolated states.
+time, so gap frames get interpolated states. Each measurement may carry its own noise: ``noise[k]``
+multiplies ``meas_std`` at time k (a less trusted box moves the trajectory less).
 """
 
 from __future__ import annotations
@@ -61,38 +62,44 @@ def predict(model: MotionModel, x: np.ndarray, P: np.ndarray, dt: float) -> tupl
     return F @ x, F @ P @ F.T + model.process_noise(dt)
 
 
-def innovation_cov(model: MotionModel, P: np.ndarray) -> np.ndarray:
-    """S = H P H^T + R (2, 2): covariance of the predicted centre measurement."""
-    return H @ P @ H.T + model.R
+def innovation_cov(model: MotionModel, P: np.ndarray, noise: float = 1.0) -> np.ndarray:
+    """S = H P H^T + R (2, 2): covariance of the predicted centre measurement; ``noise`` scales
+    the measurement's standard deviation."""
+    return H @ P @ H.T + model.R * noise ** 2
 
 
-def update(model: MotionModel, x: np.ndarray, P: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Posterior after measuring centre ``z`` (2,) (Joseph form keeps P symmetric positive)."""
-    S = innovation_cov(model, P)
+def update(model: MotionModel, x: np.ndarray, P: np.ndarray, z: np.ndarray,
+           noise: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior after measuring centre ``z`` (2,) with ``noise`` x ``meas_std`` (Joseph form keeps P
+    symmetric positive)."""
+    S = innovation_cov(model, P, noise)
     K = P @ H.T @ np.linalg.inv(S)
     x = x + K @ (np.asarray(z, dtype=np.float64) - H @ x)
     I_KH = np.eye(4) - K @ H
-    P = I_KH @ P @ I_KH.T + K @ model.R @ K.T
+    P = I_KH @ P @ I_KH.T + K @ (model.R * noise ** 2) @ K.T
     return x, P
 
 
-def smooth(model: MotionModel, times: np.ndarray, centres: list[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
+def smooth(model: MotionModel, times: np.ndarray, centres: list[np.ndarray | None],
+           noise: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """RTS-smoothed states at ``times`` (T,) seconds, increasing; ``centres[k]`` the measured centre
-    (2,) at ``times[k]`` or None. The first entry must be measured. Returns means (T, 4) and
-    covariances (T, 4, 4)."""
+    (2,) at ``times[k]`` or None; ``noise`` (T,) the factor on ``meas_std`` of each measurement
+    (default 1). The first entry must be measured. Returns means (T, 4) and covariances (T, 4, 4)."""
     if centres[0] is None:
         raise ValueError("the first time of a track must have a measurement")
     n = len(times)
+    noise = np.ones(n) if noise is None else np.asarray(noise, dtype=np.float64)
     xf, Pf = np.zeros((n, 4)), np.zeros((n, 4, 4))
     xp, Pp = np.zeros((n, 4)), np.zeros((n, 4, 4))
     x, P = model.initial(centres[0])
+    P[:2, :2] *= noise[0] ** 2
     xp[0], Pp[0] = x, P
     for k in range(n):
         if k:
             x, P = predict(model, x, P, float(times[k] - times[k - 1]))
             xp[k], Pp[k] = x, P
         if centres[k] is not None and k:
-            x, P = update(model, x, P, centres[k])
+            x, P = update(model, x, P, centres[k], float(noise[k]))
         xf[k], Pf[k] = x, P
     xs, Ps = xf.copy(), Pf.copy()
     for k in range(n - 2, -1, -1):

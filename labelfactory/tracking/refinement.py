@@ -2,16 +2,25 @@
 :mod:`labelfactory.geometry.boxes`).
 
 * **Size**: a rigid object has one size: the weighted median of the observed ``l, w, h``, each
-  observation weighted by ``score * (1 + LiDAR points in the box)``.
+  observation weighted by ``score * (1 + LiDAR points in the box)``; then the footprint shrinks to
+  the extent of the returns pooled over the track's frames where a face spanning that axis was
+  seen (:func:`footprint_from_returns`: the observed boxes carry their class's size prior, which
+  no median of them can correct).
 * **Motion**: the centres are RTS-smoothed with the constant-velocity filter over every frame of
-  the lifetime (gap frames get interpolated states). A track is *moving* when its mean speed
-  (net smoothed displacement / duration) exceeds ``speed_threshold`` (m/s) and the displacement
-  exceeds the object's length: the centre of a parked object's boxes drifts as different parts of
-  it come into view, but never by more than its own length.
-* **Moving track**: centre = smoothed centre; heading = direction of the smoothed velocity in
-  frames faster than ``speed_threshold``, else that of the nearest such frame, front/back from
-  the motion (:func:`motion_heading`: a reversing vehicle keeps its front); velocity = the
-  smoothed velocity.
+  the lifetime (gap frames get interpolated states); each centre's noise is ``meas_std`` times
+  :func:`centre_noise` of its score (a weak box, e.g. a low-score teacher detection, moves the
+  trajectory less). A track is *moving* when its mean speed (net smoothed displacement /
+  duration) exceeds ``speed_threshold`` (m/s) and the displacement exceeds ``static_drift`` times
+  the object's length: the centre of a parked object's boxes drifts as different parts of it come
+  into view, by a fraction of its length (a short track of a fast long vehicle travels less than
+  its length).
+* **Moving track**: the centres off the line through their neighbours (:func:`off_track`: a
+  duplicate box or a neighbour's box that joined the track) are left out and the rest smoothed
+  again (:func:`robust_smooth`); centre = smoothed centre; heading = direction of the smoothed
+  velocity in frames faster than ``speed_threshold``, else that of the nearest such frame,
+  front/back from the motion (:func:`motion_heading`: a reversing vehicle keeps its front);
+  velocity = the smoothed velocity (every box of the track, its off-line ones included, gets
+  the trajectory's centre and velocity).
 * **Static track**: one world-frame box for every frame: weighted median centre, axis = weighted
   circular mean of the observed yaws modulo pi, pointing along the weighted majority of the
   observed headings; velocity 0.
@@ -47,6 +56,20 @@ class RefinementConfig(Section):
     min_returns: int = Field(default=10, ge=1)
     #: the percentile of the returns' heights above the box bottom taken as the height.
     top_percentile: float = Field(default=98.0, gt=0.0, le=100.0)
+    #: shrink a track's footprint to the extent of the returns in and around its box, pooled over its frames.
+    refit_footprint: bool = True
+    #: an axis shrinks to the returns' extent only when the extent covers at least this fraction of it.
+    footprint_cover: float = Field(default=0.8, gt=0.0, le=1.0)
+    #: returns up to this fraction of the box's length (width) outside it count for the footprint's extent.
+    footprint_margin: float = Field(default=0.1, ge=0.0)
+    #: a track moves only when it travels farther than this fraction of its length (parked boxes drift).
+    static_drift: float = Field(default=0.4, ge=0.0)
+    #: a box's centre noise is meas_std x sqrt(the track's best score / its score): weak boxes pull less.
+    score_noise: bool = True
+    #: a box farther than this many noise sigmas from its neighbours' line is not smoothed over (0: never).
+    outlier_sigma: float = Field(default=3.0, ge=0.0)
+    #: seconds either side of a box whose other boxes' straight line it is checked against.
+    outlier_window_s: float = Field(default=1.5, gt=0.0)
 
 
 @dataclass(frozen=True)
@@ -122,20 +145,108 @@ def height_from_returns(heights: np.ndarray, height: float, cfg: RefinementConfi
     return max(height, float(np.percentile(heights, cfg.top_percentile)))
 
 
+def centre_noise(scores: np.ndarray) -> np.ndarray:
+    """Factor (n,) >= 1 on ``meas_std`` of each box of a track from its score (n,): sqrt(best / own)."""
+    s = np.maximum(np.asarray(scores, dtype=np.float64), 1e-3)
+    return np.sqrt(s.max() / s)
+
+
+def off_track(times: np.ndarray, centres: list[np.ndarray | None], noise: np.ndarray, limit: float,
+              window_s: float) -> list[int]:
+    """Times k (increasing) whose centre lies farther than ``limit`` x ``noise[k]`` (m) from the
+    straight line fitted (weights 1 / noise^2, least squares in time) to the *other* remaining
+    centres within ``window_s`` seconds; a time with fewer than three such neighbours is never off
+    track. Leaving the centre itself out of its line keeps a gross outlier (a duplicate box, a
+    neighbour's box) from hiding itself; taking the worst one out first, then checking again,
+    keeps it from bending its neighbours' lines."""
+    left = [k for k, c in enumerate(centres) if c is not None]
+    off: list[int] = []
+    while True:
+        worst, excess = None, 1.0
+        for k in left:
+            near = [j for j in left if j != k and abs(times[j] - times[k]) <= window_s + 1e-9]
+            if len(near) < 3:
+                continue
+            w = np.sqrt(1.0 / noise[near] ** 2)[:, None]
+            A = np.stack([np.ones(len(near)), times[near] - times[k]], axis=1) * w
+            line_at_k = np.linalg.lstsq(A, np.stack([centres[j] for j in near]) * w, rcond=None)[0][0]
+            ratio = float(np.hypot(*(centres[k] - line_at_k))) / (limit * noise[k])
+            if ratio > excess:
+                worst, excess = k, ratio
+        if worst is None:
+            return sorted(off)
+        off.append(worst)
+        left.remove(worst)
+
+
+def robust_smooth(model: MotionModel, times: np.ndarray, centres: list[np.ndarray | None], noise: np.ndarray,
+                  cfg: RefinementConfig) -> np.ndarray:
+    """Smoothed states (T, 4) of :func:`~labelfactory.tracking.kalman.smooth` over the centres that are
+    not :func:`off_track` (limit ``outlier_sigma`` x ``meas_std``, window ``outlier_window_s``). When
+    more than a third of the centres are off track the track is no line at all (a parked object's
+    drifting boxes) and every centre is kept; the first kept centre starts the filter."""
+    if cfg.outlier_sigma > 0:
+        off = set(off_track(times, centres, noise, cfg.outlier_sigma * model.meas_std, cfg.outlier_window_s))
+        kept = [None if k in off else c for k, c in enumerate(centres)]
+        first = next((k for k, c in enumerate(kept) if c is not None), None)
+        if off and 3 * len(off) <= sum(c is not None for c in centres) and first is not None:
+            states = np.zeros((len(times), 4))
+            states[first:] = smooth(model, times[first:], kept[first:], noise[first:])[0]
+            if first:  # before the first kept centre: the trajectory extrapolated back
+                dt = times[:first] - times[first]
+                states[:first, :2] = states[first, :2] + dt[:, None] * states[first, 2:]
+                states[:first, 2:] = states[first, 2:]
+            return states
+    return smooth(model, times, centres, noise)[0]
+
+
+def footprint_from_returns(frames_xy: list[np.ndarray], length: float, width: float,
+                           cfg: RefinementConfig) -> tuple[float, float]:
+    """The track's (length, width) given, per observed frame, the box-local BEV coordinates (P, 2)
+    (m, x along the heading) of the returns inside its box grown by ``footprint_margin`` of each axis each side.
+
+    The returns of the frames with at least ``min_returns`` of them are pooled (a rigid object,
+    one box frame); along each axis their extent (max - min) is what of the object was seen. A
+    truncated observation (part of the object out of view or occluded) only ever adds less, so
+    it cannot pull the size down. The box shrinks to the extent (centre kept) when the extent
+    covers at least ``footprint_cover`` of the box: a face spanning that axis was seen (a side
+    for the length, the front or back for the width); otherwise the axis keeps its size. It
+    never grows; the margin keeps a box that sits off its object from cutting the extent short."""
+    if not cfg.refit_footprint:
+        return length, width
+    pooled = [xy for xy in frames_xy if len(xy) >= cfg.min_returns]
+    if not pooled:
+        return length, width
+    xy = np.concatenate(pooled)
+    extent = xy.max(axis=0) - xy.min(axis=0)
+    size = np.array([length, width])
+    covered = extent >= cfg.footprint_cover * size
+    out = np.where(covered, np.minimum(size, extent), size)
+    return float(out[0]), float(out[1])
+
+
 def fit_track(times: np.ndarray, frames: np.ndarray, boxes: np.ndarray, weights: np.ndarray, model: MotionModel,
-              cfg: RefinementConfig) -> TrackFit:
+              cfg: RefinementConfig, scores: np.ndarray | None = None) -> TrackFit:
     """Refine one track observed at ``frames`` (n,) increasing frame indices into ``times`` (F,) s,
-    with global ``boxes`` (n, 7) and ``weights`` (n,) > 0 (see the module doc)."""
+    with global ``boxes`` (n, 7), ``weights`` (n,) > 0 and detector ``scores`` (n,) (see the module
+    doc; without scores every centre has the same noise)."""
     span = np.arange(frames[0], frames[-1] + 1)
     slot = {int(k): i for i, k in enumerate(frames)}
     centres = [boxes[slot[int(k)], :2] if int(k) in slot else None for k in span]
-    states, _ = smooth(model, times[span], centres)
+    per_box = centre_noise(scores) if cfg.score_noise and scores is not None else np.ones(len(frames))
+    noise = np.array([per_box[slot[int(k)]] if int(k) in slot else 1.0 for k in span])
+    states, _ = smooth(model, times[span], centres, noise)
     size = np.array([weighted_median(boxes[:, c], weights) for c in (3, 4, 5)])
     bottoms = boxes[:, 2] - boxes[:, 5] / 2.0
     duration = float(times[span[-1]] - times[span[0]])
     travel = float(np.hypot(*(states[-1, :2] - states[0, :2])))
     heading = motion_heading(states[:, 2:], cfg.speed_threshold)
-    moving = duration > 0 and travel / duration > cfg.speed_threshold and travel > size[0] and heading is not None
+    moving = (duration > 0 and travel / duration > cfg.speed_threshold and travel > cfg.static_drift * size[0]
+              and heading is not None)
+    if moving:  # the trajectory and velocity without the boxes off its line
+        states = robust_smooth(model, times[span], centres, noise, cfg)
+        heading = motion_heading(states[:, 2:], cfg.speed_threshold)
+        moving = heading is not None
     out = np.zeros((len(span), 7))
     out[:, 3:6] = size
     if moving:

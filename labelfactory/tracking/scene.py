@@ -20,7 +20,8 @@ from labelfactory.geometry.iou import bev_iou
 from labelfactory.geometry.boxes import normalize_yaw, points_to_box_local
 from labelfactory.tracking.association import AssociationConfig, associate
 from labelfactory.tracking.recall import RecallConfig, is_flicker, lidar_support, track_score
-from labelfactory.tracking.refinement import RefinementConfig, TrackFit, fit_track, height_from_returns
+from labelfactory.tracking.refinement import (RefinementConfig, TrackFit, fit_track, footprint_from_returns,
+                                                height_from_returns)
 from labelfactory.tracking.world import to_global, to_lidar, velocity_to_lidar
 
 #: Tolerances below which a refined field counts as unchanged (centre and size m, yaw rad, score).
@@ -107,9 +108,10 @@ def track_scene(frames: SceneFrames, pseudo: Boxes, others: Boxes, scene_id: str
                     changed[r].append("score")
         if len(rows) < max(assoc.confirm_hits, 2):
             continue
-        fit = fit_track(frames.times, frame_of[rows], boxes_g[rows], weights[rows], model, refine)
+        fit = fit_track(frames.times, frame_of[rows], boxes_g[rows], weights[rows], model, refine,
+                        pseudo.scores[rows])
         stats.moving += int(fit.moving)
-        _refit_height(fit, rows, frame_of, frames, points, recall.ground_clearance, refine)
+        _refit_size(fit, rows, frame_of, frames, points, recall.ground_clearance, refine)
         _apply(fit, rows, frame_of, frames, boxes, velocity, changed)
         if recall.fill_gaps:
             added += _gap_boxes(fit, rows, frame_of, frames, pseudo, others, points, tid, cls,
@@ -144,27 +146,34 @@ def _track_class(classes: np.ndarray, weights: np.ndarray) -> str:
     return max(totals, key=lambda c: totals[c])
 
 
-def _refit_height(fit: TrackFit, rows: np.ndarray, frame_of: np.ndarray, frames: SceneFrames, points,
-                  clearance: float, cfg: RefinementConfig) -> None:
-    """Raise the fit's height to what the returns over its footprint show (in place, bottom kept)."""
-    if not cfg.refit_height:
+def _refit_size(fit: TrackFit, rows: np.ndarray, frame_of: np.ndarray, frames: SceneFrames, points,
+                clearance: float, cfg: RefinementConfig) -> None:
+    """Refit the fit's height (raised to the returns over its footprint, bottom kept) and footprint
+    (shrunk to the returns in and around it, centre kept) from the returns of its observed frames
+    (in place)."""
+    if not (cfg.refit_height or cfg.refit_footprint):
         return
     h = float(fit.boxes[0, 5])
-    heights = []
+    heights, local_xy = [], []
     for r in rows:
         k = int(frame_of[r])
         box = to_lidar(fit.boxes[k - int(fit.frames[0]) : k - int(fit.frames[0]) + 1], frames.poses[k])[0]
         pts = points(k)
-        near = np.hypot(pts[:, 0] - box[0], pts[:, 1] - box[1]) <= np.hypot(box[3], box[4]) / 2.0
+        ml, mw = cfg.footprint_margin * box[3], cfg.footprint_margin * box[4]
+        near = np.hypot(pts[:, 0] - box[0], pts[:, 1] - box[1]) <= np.hypot(box[3] + 2 * ml, box[4] + 2 * mw) / 2.0
         local = points_to_box_local(pts[near], box[None])[0]
         up = local[:, 2] + h / 2.0  # height above the bottom
-        inside = (np.abs(local[:, 0]) <= box[3] / 2) & (np.abs(local[:, 1]) <= box[4] / 2) & \
-                 (up >= clearance) & (up <= h + cfg.headroom)
+        body = (up >= clearance) & (up <= h + cfg.headroom)
+        inside = (np.abs(local[:, 0]) <= box[3] / 2) & (np.abs(local[:, 1]) <= box[4] / 2) & body
+        grown = (np.abs(local[:, 0]) <= box[3] / 2 + ml) & (np.abs(local[:, 1]) <= box[4] / 2 + mw) & body & (up <= h)
         heights.append(up[inside])
+        local_xy.append(local[grown, :2])
     new = height_from_returns(np.concatenate(heights) if heights else np.zeros(0), h, cfg)
     if new > h:
         fit.boxes[:, 2] += (new - h) / 2.0
         fit.boxes[:, 5] = new
+    l, w = float(fit.boxes[0, 3]), float(fit.boxes[0, 4])
+    fit.boxes[:, 3], fit.boxes[:, 4] = footprint_from_returns(local_xy, l, w, cfg)
 
 
 def _apply(fit: TrackFit, rows: np.ndarray, frame_of: np.ndarray, frames: SceneFrames, boxes: np.ndarray,

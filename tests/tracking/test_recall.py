@@ -15,9 +15,9 @@ from tests.tracking.sequences import ego_poses, no_gt, scene, straight
 N = 10
 
 
-def _run(frames, boxes, others=None, **recall):
+def _run(frames, boxes, others=None, refine=RefinementConfig(), **recall):
     return track_scene(frames, boxes, others if others is not None else no_gt(), "s", AssociationConfig(),
-                       RefinementConfig(), RecallConfig(**recall))
+                       refine, RecallConfig(**recall))
 
 
 def _truck(**kw):
@@ -65,7 +65,9 @@ def test_flicker_is_dropped_and_a_confident_single_sighting_kept():
 def test_track_score_and_changed_fields():
     assert track_score(np.array([0.6, 0.8]), RecallConfig()) == np.mean([0.6, 0.8]) * 2 / 3
     frames, boxes, _ = scene(ego_poses(N), [_truck()], noise=0.3, flip_heading=True)
-    out, _ = _run(frames, boxes)
+    # the helper's returns fill the inner 80 % of each box: the footprint refit would (rightly) read
+    # them as a smaller object, so it is off here, where the observed sizes are the true ones
+    out, _ = _run(frames, boxes, refine=RefinementConfig(refit_footprint=False))
     assert all({"center", "yaw", "velocity"} <= set(c) for c in out.changed)
     assert all("size" not in c for c in out.changed), "observed sizes were right: unchanged"
     out, _ = _run(frames, boxes, rescore=False)

@@ -1,0 +1,108 @@
+"""The velocity and size rules of a track (issue 14): velocity from the smoothed trajectory (not a
+raw difference), weak boxes and boxes off the track's line pulling it less, short tracks of long
+fast vehicles counted as moving, and the footprint from the returns pooled over the track, which
+truncated observations cannot shrink."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from labelfactory.tracking.kalman import MotionModel, smooth
+from labelfactory.tracking.refinement import (RefinementConfig, centre_noise, fit_track, footprint_from_returns,
+                                              off_track, robust_smooth)
+from tests.tracking.sequences import DT
+
+V = np.array([6.0, 2.0])  # m/s
+
+
+def _cv_track(n: int, noise: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Times (n,), true centres (n, 2) and noisy centres (n, 2) of a constant-velocity object."""
+    times = np.arange(n) * DT
+    truth = np.array([10.0, -3.0]) + times[:, None] * V
+    return times, truth, truth + np.random.default_rng(seed).normal(0.0, noise, (n, 2))
+
+
+def _boxes(centres: np.ndarray, length: float = 7.0) -> np.ndarray:
+    yaw = np.arctan2(V[1], V[0])
+    return np.array([[x, y, 1.5, length, 2.5, 3.0, yaw] for x, y in centres])
+
+
+def test_smoothed_velocity_beats_the_raw_difference_on_a_noisy_constant_velocity_track():
+    times, _, z = _cv_track(16, noise=0.4)
+    xs, _ = smooth(MotionModel(), times, list(z))
+    raw = np.diff(z, axis=0) / DT  # frame-to-frame differences of the observed centres
+    err_smooth = np.hypot(*(xs[1:, 2:] - V).T).mean()
+    err_raw = np.hypot(*(raw - V).T).mean()
+    assert err_smooth < 0.5 * err_raw, (err_smooth, err_raw)
+    assert err_smooth < 0.5
+
+
+def test_a_noisier_measurement_moves_the_trajectory_less():
+    times, truth, _ = _cv_track(6, noise=0.0)
+    z = truth.copy()
+    z[3] += [0.0, 2.0]  # one box 2 m off to the side
+    plain, _ = smooth(MotionModel(), times, list(z))
+    weak, _ = smooth(MotionModel(), times, list(z), noise=np.array([1, 1, 1, 4.0, 1, 1]))
+    assert abs(weak[3, 1] - truth[3, 1]) < 0.5 * abs(plain[3, 1] - truth[3, 1])
+    np.testing.assert_allclose(centre_noise(np.array([0.8, 0.2])), [1.0, 2.0])
+
+
+def test_a_duplicate_box_off_the_line_is_left_out_of_the_velocity():
+    times, truth, z = _cv_track(8, noise=0.1, seed=1)
+    z[0] += [-1.0, 2.5]  # the first box is a duplicate beside the object (it starts the filter)
+    boxes = _boxes(z)
+    frames = np.arange(8)
+    kept = fit_track(times, frames, boxes, np.ones(8), MotionModel(), RefinementConfig())
+    naive = fit_track(times, frames, boxes, np.ones(8), MotionModel(), RefinementConfig(outlier_sigma=0.0))
+    assert off_track(times, list(z), np.ones(8), 1.5, 1.5) == [0]
+    err_kept = np.hypot(*(kept.velocity - V).T).mean()
+    err_naive = np.hypot(*(naive.velocity - V).T).mean()
+    assert kept.moving and err_kept < 0.3 and err_naive > 2 * err_kept, (err_kept, err_naive)
+    assert np.hypot(*(kept.boxes[0, :2] - truth[0])) < 0.5, "the duplicate's row gets the trajectory's centre"
+
+
+def test_a_bent_track_keeps_every_box_when_most_are_off_a_line():
+    times = np.arange(5) * DT
+    z = np.array([[0.0, 0.0], [1.5, 0.0], [0.0, 0.1], [1.4, 0.0], [0.1, 0.0]])  # a parked object's drifting boxes
+    m, cfg = MotionModel(meas_std=0.1), RefinementConfig(outlier_sigma=3.0)
+    assert len(off_track(times, list(z), np.ones(5), 0.3, 1.5)) > 5 / 3
+    plain, _ = smooth(m, times, list(z))
+    np.testing.assert_allclose(robust_smooth(m, times, list(z), np.ones(5), cfg), plain)
+    z[2] = [0.75, 2.0]  # now one box of a line is off it: it alone is left out
+    z[[0, 1, 3, 4], 0] = [0.0, 0.5, 1.5, 2.0]
+    assert off_track(times, list(z), np.ones(5), 0.3, 1.5) == [2]
+    assert abs(robust_smooth(m, times, list(z), np.ones(5), cfg)[2, 1]) < 0.2
+
+
+def test_a_short_track_of_a_long_fast_vehicle_moves():
+    """Two boxes 0.5 s apart of a 7.2 m truck at 7 m/s: it travels 3.5 m, less than its length."""
+    times = np.arange(2) * DT
+    boxes = np.array([[x, 0.0, 1.5, 7.2, 2.5, 3.0, 0.0] for x in (0.0, 3.5)])
+    fit = fit_track(times, np.arange(2), boxes, np.ones(2), MotionModel(), RefinementConfig())
+    assert fit.moving and np.allclose(fit.velocity, [7.0, 0.0], atol=0.5), fit.velocity
+    parked = boxes.copy()
+    parked[1, 0] = 1.2  # a drift of a sixth of its length: parked
+    assert not fit_track(times, np.arange(2), parked, np.ones(2), MotionModel(), RefinementConfig()).moving
+
+
+def _side(length: float, width: float, n: int, rng) -> np.ndarray:
+    """Returns (n, 2) on the near side face and rear face of an object (box-local BEV)."""
+    along = np.c_[rng.uniform(-length / 2, length / 2, n), np.full(n, -width / 2)]
+    rear = np.c_[np.full(n, -length / 2), rng.uniform(-width / 2, width / 2, n)]
+    return np.concatenate([along, rear])
+
+
+def test_the_footprint_shrinks_to_the_returns_and_truncated_frames_do_not_pull_it_down():
+    rng = np.random.default_rng(0)
+    full = _side(6.8, 2.45, 40, rng)  # the truck is 6.8 x 2.45; its boxes carry the 7.2 x 2.6 prior
+    truncated = full[full[:, 0] < -1.5]  # a frame where the front is out of view
+    cfg = RefinementConfig()
+    l, w = footprint_from_returns([full, truncated, truncated], 7.2, 2.6, cfg)
+    np.testing.assert_allclose([l, w], [6.8, 2.45], atol=0.1)
+    l_trunc, w_trunc = footprint_from_returns([truncated, truncated], 7.2, 2.6, cfg)
+    assert l_trunc == 7.2, "only truncated views of the length: the length is kept"
+    assert abs(w_trunc - 2.45) < 0.1, "the rear face spans the width"
+    assert footprint_from_returns([full[:5]], 7.2, 2.6, cfg) == (7.2, 2.6), "too few returns: kept"
+    big = _side(8.0, 3.0, 40, rng)
+    assert footprint_from_returns([big], 7.2, 2.6, cfg) == (7.2, 2.6), "never grows"
+    assert footprint_from_returns([full], 7.2, 2.6, RefinementConfig(refit_footprint=False)) == (7.2, 2.6)
