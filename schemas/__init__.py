@@ -79,6 +79,10 @@ FRAMES = pa.schema(
         field("lidar_path", pa.string(), "absolute path of the LiDAR sweep"),
         field("lidar_format", pa.string(), "point file format (labelfactory.data.frame.POINT_FORMATS)"),
         field("num_points", pa.int64(), "points in the sweep"),
+        field("points_dropped", pa.int64(), "points of the LiDAR file farther than max_range from the sensor: "
+              "corrupt returns, dropped when read (num_points counts the rest)"),
+        field("max_range", pa.float64(), "dataset.max_range: every reader drops the points farther from the sensor",
+              unit="m"),
         field("lidar2ego", pa.list_(pa.float64(), 16), "4x4 row-major lidar->ego transform"),
         field("ego2global", pa.list_(pa.float64(), 16), "4x4 row-major ego->global transform"),
         field("cameras", pa.list_(CAMERA_STRUCT), "cameras: K 3x3 row-major pixels, lidar2cam 4x4 row-major (OpenCV camera frame)"),

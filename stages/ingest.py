@@ -2,9 +2,10 @@
 
 One row per frame (schemas.FRAMES): ids, sensor file paths, calibration, poses and GT boxes in the
 box convention. Every frame is validated here (points readable and finite, at least one camera,
-images present) so later stages can trust the index. Points farther than the LiDAR format's
-``max_range`` are corrupt returns: every reader drops them (``num_points`` counts the rest) and
-ingest logs a warning per frame with their count. With ``dataset.sweeps > 1`` the row also holds
+images present) so later stages can trust the index. Points farther than ``dataset.max_range``
+(metres from the sensor) are corrupt returns: every reader drops them (the row's ``max_range``;
+``num_points`` counts the rest, ``points_dropped`` them) and ingest logs a warning per frame with
+their count. With ``dataset.sweeps > 1`` the row also holds
 the frame's past sweeps (paths, timestamps, sweep -> lidar transforms), each file checked here
 the same way, so workers accumulate them without the dataset's tables.
 """
@@ -12,14 +13,15 @@ the same way, so workers accumulate them without the dataset's tables.
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pyarrow as pa
 
 from labelfactory.config import Section
 from labelfactory.data.frame import read_points
-from labelfactory.data.lidar import lidar_format
 from labelfactory.data.rows import frame_to_row, frames_table
 from labelfactory.errors import DataError
 from labelfactory.imageio import read_image
@@ -49,20 +51,21 @@ def _check_image(cam) -> None:
                         f"{cam.width}x{cam.height}", where=cam.image_path, fix="use the images the calibration belongs to")
 
 
-def _read_lidar(frame, path: str):
-    """The points of one LiDAR file of ``frame`` (shape and finiteness validated, errors naming the
-    file); a warning counts the points beyond the format's ``max_range``, which are dropped."""
-    points, dropped = read_points(path, frame.lidar_format)
+def _read_lidar(frame, path: str) -> tuple[np.ndarray, int]:
+    """``(points, dropped)`` of one LiDAR file of ``frame`` (shape and finiteness validated, errors
+    naming the file); a warning counts the ``dropped`` points beyond ``frame.max_range``."""
+    points, dropped = read_points(path, frame.lidar_format, frame.max_range)
     if dropped:
         log.warning("%s: frame %s: %d of %d points lie farther than %g m from the sensor and are dropped", path,
-                    frame.frame_id, dropped, dropped + points.shape[0], lidar_format(frame.lidar_format).max_range)
-    return points
+                    frame.frame_id, dropped, dropped + points.shape[0], frame.max_range)
+    return points, dropped
 
 
 def run_frame(ctx: FrameContext[IngestConfig]) -> pa.Table:
-    frame = ctx.frame
+    frame = replace(ctx.frame, max_range=ctx.run_config.dataset.max_range)
     cfg = ctx.section
-    points = _read_lidar(frame, frame.lidar_path)
+    points, dropped = _read_lidar(frame, frame.lidar_path)
+    ctx.count_dropped(f"beyond {frame.max_range:g} m", "lidar points", dropped)  # the shard's total, for run and status
     for sweep in frame.sweeps:  # dataset.sweeps > 1: the past sweeps the frame accumulates, checked the same way
         _read_lidar(frame, sweep.lidar_path)
     if cfg.require_cameras and not frame.cameras:
@@ -75,8 +78,8 @@ def run_frame(ctx: FrameContext[IngestConfig]) -> pa.Table:
                                 fix="copy the camera images, or set ingest.require_images=false")
             if cfg.decode_images:
                 _check_image(cam)
-    return frames_table([frame_to_row(frame, points.shape[0])])
+    return frames_table([frame_to_row(frame, points.shape[0], dropped)])
 
 
-STAGE = Stage(name="ingest", version="4", kind="source", config_type=IngestConfig, inputs=(), schema=FRAMES,
+STAGE = Stage(name="ingest", version="5", kind="source", config_type=IngestConfig, inputs=(), schema=FRAMES,
               run_frame=run_frame, uses=("dataset",), description="frame index from the dataset adapter")

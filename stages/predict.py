@@ -14,6 +14,7 @@ from labelfactory.models import InputSpec, collate, detect, make_sample
 from labelfactory.models.checkpoint import load_artifact
 from labelfactory.models.device import TorchSection, autocast, gpu_resources
 from labelfactory.models.inference import model_device
+from labelfactory.models.threads import section_threads
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import LABELS
 from labelfactory.schemas.codecs import labels_table
@@ -31,6 +32,7 @@ def setup(cfg: PredictConfig, config, artifacts):
     return student, InputSpec.for_student(student.cfg)
 
 
+@section_threads
 def run_frame(ctx: FrameContext[PredictConfig]) -> pa.Table:
     student, spec = ctx.state
     with autocast(model_device(student), ctx.section.precision):
@@ -41,7 +43,7 @@ def run_frame(ctx: FrameContext[PredictConfig]) -> pa.Table:
                         velocity=det.velocity)
 
 
-STAGE = Stage(name="predict", version="1", kind="map", config_type=PredictConfig, inputs=("ingest", "student"),
+STAGE = Stage(name="predict", version="2", kind="map", config_type=PredictConfig, inputs=("ingest", "student"),
               schema=LABELS, run_frame=run_frame, setup=setup,
               resources_for=lambda cfg: gpu_resources(cfg.device),  # a GPU worker unless device = "cpu"
               description="student inference on every frame")

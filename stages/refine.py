@@ -35,6 +35,7 @@ from labelfactory.models import InputSpec, collate, make_local_queries, make_sam
 from labelfactory.models.checkpoint import load_artifact
 from labelfactory.models.device import TorchSection, autocast, gpu_resources
 from labelfactory.models.inference import model_device
+from labelfactory.models.threads import section_threads
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import LABELS
 from labelfactory.schemas.codecs import labels_table, read_boxes
@@ -98,6 +99,7 @@ def teacher_pass(teacher, spec, frame, proposals: Boxes):
     return predict(teacher, collate([make_sample(frame, spec, local=queries)]))[0]
 
 
+@section_threads
 def run_frame(ctx: FrameContext[RefineConfig]) -> pa.Table:
     cfg = ctx.section
     teacher, spec, unseen = ctx.state
@@ -115,7 +117,7 @@ def run_frame(ctx: FrameContext[RefineConfig]) -> pa.Table:
 
 STAGE = Stage(
     name="refine",
-    version="4",
+    version="5",
     kind="map",
     config_type=RefineConfig,
     inputs=("ingest", "gbs", "teacher"),

@@ -33,6 +33,7 @@ from labelfactory.models import HeatmapProposals, InputSpec, StudentConfig, Trai
 from labelfactory.models.checkpoint import save_artifact
 from labelfactory.models.device import TorchSection, gpu_resources
 from labelfactory.models.history import history_summary
+from labelfactory.models.threads import section_threads
 from labelfactory.models.train import fit_items
 from labelfactory.runtime.stage import FitContext, Stage
 from labelfactory.schemas.codecs import read_boxes
@@ -106,6 +107,7 @@ def training_items(ctx: FitContext[StudentStageConfig], cfg: StudentStageConfig,
     return items
 
 
+@section_threads  # training and model.json under student.threads
 def fit(ctx: FitContext[StudentStageConfig]) -> None:
     cfg = ctx.section
     split = ctx.split
@@ -129,7 +131,7 @@ def fit(ctx: FitContext[StudentStageConfig]) -> None:
 
 STAGE = Stage(
     name="student",
-    version="1",
+    version="2",
     kind="fit",
     config_type=StudentStageConfig,
     inputs=("ingest", "gbs", "fuse", "teacher_heatmaps"),

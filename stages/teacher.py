@@ -47,6 +47,7 @@ from labelfactory.models.checkpoint import save_artifact
 from labelfactory.models.device import TorchSection, gpu_resources
 from labelfactory.models.history import history_summary
 from labelfactory.models.teacher_decode import out_of_fold
+from labelfactory.models.threads import section_threads
 from labelfactory.models.train import fit_items
 from labelfactory.models.transfer import OutOfFold, TransferCalibration, calibrate
 from labelfactory.runtime.stage import FitContext, Stage
@@ -188,6 +189,7 @@ def training_items(ctx: FitContext[TeacherStageConfig], cfg: TeacherStageConfig)
     return items
 
 
+@section_threads  # training, calibration and model.json under teacher.threads
 def fit(ctx: FitContext[TeacherStageConfig]) -> None:
     cfg = ctx.section
     split = ctx.split
@@ -254,7 +256,7 @@ def transfer_calibration(model, items: list[TeacherItem], build, frames_per_batc
 
 STAGE = Stage(
     name="teacher",
-    version="5",
+    version="6",
     kind="fit",
     config_type=TeacherStageConfig,
     inputs=("ingest", "gbs", "match"),

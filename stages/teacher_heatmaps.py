@@ -18,6 +18,7 @@ from labelfactory.models import InputSpec, collate, make_sample, predict
 from labelfactory.models.checkpoint import load_artifact
 from labelfactory.models.device import TorchSection, autocast, gpu_resources
 from labelfactory.models.inference import model_device
+from labelfactory.models.threads import section_threads
 from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import HEATMAP_PROPOSALS
 
@@ -35,6 +36,7 @@ def setup(cfg: TeacherHeatmapsConfig, config, artifacts):
     return teacher, InputSpec.for_teacher(teacher.cfg)
 
 
+@section_threads
 def run_frame(ctx: FrameContext[TeacherHeatmapsConfig]) -> pa.Table:
     cfg = ctx.section
     teacher, spec = ctx.state
@@ -43,7 +45,7 @@ def run_frame(ctx: FrameContext[TeacherHeatmapsConfig]) -> pa.Table:
     return pred.proposals.to_table(ctx.frame_id, cfg.min_score, teacher.cfg.vocabulary.classes)
 
 
-STAGE = Stage(name="teacher_heatmaps", version="2", kind="map", config_type=TeacherHeatmapsConfig,
+STAGE = Stage(name="teacher_heatmaps", version="3", kind="map", config_type=TeacherHeatmapsConfig,
               inputs=("ingest", "teacher"), schema=HEATMAP_PROPOSALS, run_frame=run_frame, setup=setup,
               resources_for=lambda cfg: gpu_resources(cfg.device),  # a GPU worker unless device = "cpu"
               description="the frozen teacher's top-K heatmap proposals per frame (for HPD)")

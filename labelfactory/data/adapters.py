@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
 from labelfactory.classes import DEFAULT_VOCABULARY, CategoryMap, Vocabulary
 from labelfactory.data.frame import Frame
+from labelfactory.data.lidar import DEFAULT_MAX_RANGE
 from labelfactory.errors import ConfigError
 from labelfactory.registry import registered
 
@@ -50,6 +51,9 @@ class DatasetConfig(BaseModel):
     cameras: list[str] = []
     #: keep only the first ``max_frames`` frames (in list order); 0 = all.
     max_frames: int = Field(default=0, ge=0)
+    #: metres from the LiDAR; a point farther away is a corrupt return, dropped (and counted) when
+    #: read. Left out of the cache key at its default.
+    max_range: float = Field(default=DEFAULT_MAX_RANGE, gt=0, exclude_if=lambda v: v == DEFAULT_MAX_RANGE)
     #: LiDAR sweeps per frame: the keyframe plus up to ``sweeps - 1`` past sweeps, motion-compensated
     #: into its lidar frame with a time lag (:mod:`labelfactory.data.sweeps`); kinds with past sweeps
     #: only (nuscenes, nuscenes-info, synthetic). Left out of the cache key at its default.

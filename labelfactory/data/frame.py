@@ -2,7 +2,8 @@
 
 A :class:`Frame` references its sensor files by path; points are loaded on demand with
 :func:`load_points` and validated (shape, finiteness) with a message naming the file; points
-beyond the format's ``max_range`` are dropped there (:func:`read_points` also counts them).
+beyond ``dataset.max_range`` (default: the format's ``max_range``) are dropped there
+(:func:`read_points` also counts them).
 """
 
 from __future__ import annotations
@@ -104,6 +105,8 @@ class Frame:
     ``nsweeps``: ``dataset.sweeps``, the clouds :meth:`points` accumulates (1: the keyframe file
     alone, as read); ``sweeps``: the past sweeps it accumulates, newest first, at most
     ``nsweeps - 1`` (fewer at the start of a scene). See :mod:`labelfactory.data.sweeps`.
+    ``max_range``: metres, ``dataset.max_range``: :meth:`points` drops points farther from the
+    sensor (None: the LiDAR format's ``max_range``).
     """
 
     frame_id: str
@@ -118,6 +121,7 @@ class Frame:
     dataset: str = ""
     nsweeps: int = 1
     sweeps: tuple[Sweep, ...] = ()
+    max_range: float | None = None
 
     def __post_init__(self) -> None:
         if int(self.nsweeps) < 1:
@@ -141,30 +145,30 @@ class Frame:
         (x, y, z, intensity, ...): the keyframe file with ``nsweeps = 1``, else the keyframe and
         its past sweeps accumulated (:meth:`points_and_lag`)."""
         if self.nsweeps == 1:
-            return load_points(self.lidar_path, self.lidar_format)
+            return load_points(self.lidar_path, self.lidar_format, self.max_range)
         return self.points_and_lag()[0]
 
     def points_and_lag(self) -> tuple[np.ndarray, np.ndarray]:
         """``(points, lag)``: :meth:`points` and each point's time lag (P,) float64, seconds before
         the keyframe (0 for the keyframe's own points, and for every point with ``nsweeps = 1``)."""
-        key = load_points(self.lidar_path, self.lidar_format)
+        key = load_points(self.lidar_path, self.lidar_format, self.max_range)
         if self.nsweeps == 1:
             return key, np.zeros(key.shape[0])
-        past = [load_points(s.lidar_path, self.lidar_format) for s in self.sweeps]
+        past = [load_points(s.lidar_path, self.lidar_format, self.max_range) for s in self.sweeps]
         return accumulate(key, self.timestamp, self.sweeps, past)
 
 
-def load_points(path: str | Path, fmt: str) -> np.ndarray:
+def load_points(path: str | Path, fmt: str, max_range: float | None = None) -> np.ndarray:
     """Read and validate a LiDAR file. Returns (P, C) float32, C = the format's ``dims``: the
     points of :func:`read_points`."""
-    return read_points(path, fmt)[0]
+    return read_points(path, fmt, max_range)[0]
 
 
-def read_points(path: str | Path, fmt: str) -> tuple[np.ndarray, int]:
+def read_points(path: str | Path, fmt: str, max_range: float | None = None) -> tuple[np.ndarray, int]:
     """Read and validate a LiDAR file: ``(points (P, C) float32, dropped)``, C = the format's
-    ``dims``, ``dropped`` the number of points farther than the format's ``max_range`` (metres,
-    Euclidean from the sensor origin), which are left out (the others keep their order; the
-    array is the file's own when none is dropped).
+    ``dims``, ``dropped`` the number of points farther than ``max_range`` (metres, Euclidean from
+    the sensor origin; None: the format's ``max_range``), which are left out (the others keep
+    their order; the array is the file's own when none is dropped).
 
     Raises :class:`DataError` naming the file when the format is unknown, or the file is missing,
     truncated (size not a multiple of the point record), empty, holds NaN/inf coordinates or
@@ -181,11 +185,12 @@ def read_points(path: str | Path, fmt: str) -> tuple[np.ndarray, int]:
             where=path,
             fix="clean the sweep (drop non-finite points) or drop the frame",
         )
+    limit = spec.max_range if max_range is None else float(max_range)
     xyz = pts[:, :3].astype(np.float64)  # float32 squares of corrupt values (1e30) would overflow
-    far = np.einsum("ij,ij->i", xyz, xyz) > spec.max_range ** 2
+    far = np.einsum("ij,ij->i", xyz, xyz) > limit ** 2
     if not far.any():
         return pts, 0
     if far.all():
-        raise DataError(f"all {pts.shape[0]} points lie farther than {spec.max_range:g} m from the sensor", where=path,
-                        fix="check the sweep's units (metres) and format, or drop the frame")
+        raise DataError(f"all {pts.shape[0]} points lie farther than {limit:g} m from the sensor", where=path,
+                        fix="check the sweep's units (metres) and format, set dataset.max_range, or drop the frame")
     return pts[~far], int(far.sum())

@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 
 from labelfactory.data.frame import Camera, Frame, GTBoxes
+from labelfactory.data.lidar import lidar_format
 from labelfactory.data.sweeps import Sweep
 from labelfactory.errors import DataError
 from labelfactory.geometry.boxes import BOX_COLUMNS
@@ -28,7 +29,9 @@ def _text_path(path: object, what: str, frame_id: str) -> str:
     return text
 
 
-def frame_to_row(frame: Frame, num_points: int) -> dict:
+def frame_to_row(frame: Frame, num_points: int, points_dropped: int = 0) -> dict:
+    """The ``frames`` row of ``frame``: ``num_points`` points read, ``points_dropped`` left out as
+    farther than ``frame.max_range`` (None: written as the format's range)."""
     gt = frame.gt
     return {
         "frame_id": frame.frame_id,
@@ -38,6 +41,8 @@ def frame_to_row(frame: Frame, num_points: int) -> dict:
         "lidar_path": _text_path(frame.lidar_path, "the lidar file", frame.frame_id),
         "lidar_format": frame.lidar_format,
         "num_points": int(num_points),
+        "points_dropped": int(points_dropped),
+        "max_range": float(lidar_format(frame.lidar_format).max_range if frame.max_range is None else frame.max_range),
         "lidar2ego": np.asarray(frame.lidar2ego, dtype=np.float64).reshape(-1).tolist(),
         "ego2global": np.asarray(frame.ego2global, dtype=np.float64).reshape(-1).tolist(),
         "nsweeps": int(frame.nsweeps),
@@ -107,6 +112,7 @@ def frame_from_row(row: dict) -> Frame:
         lidar2ego=np.asarray(row["lidar2ego"], dtype=np.float64).reshape(4, 4),
         ego2global=np.asarray(row["ego2global"], dtype=np.float64).reshape(4, 4),
         dataset=row["dataset"],
+        max_range=row.get("max_range"),
         nsweeps=int(row.get("nsweeps") or 1),
         sweeps=tuple(Sweep(sw["lidar_path"], sw["timestamp"], np.asarray(sw["sweep2lidar"], dtype=np.float64).reshape(4, 4))
                      for sw in row.get("sweeps") or ()),

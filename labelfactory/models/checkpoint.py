@@ -2,12 +2,13 @@
 
 A *model file* holds ``{"format", "kind", "config", "state_dict"}`` and rebuilds the model without the
 code that trained it (:func:`load_model`). A *training checkpoint* (``ckpt-<step>.pt`` in a work
-directory) also holds the optimizer state, the torch RNG state and the completed step count, so that
-resuming continues exactly where the run stopped. A fit stage's *artifact* is a folder with the
-model file ``model.pt`` and ``model.json`` (what the stage reports about the training)
-(:func:`save_artifact` / :func:`load_artifact`). A model of a vocabulary other than nuScenes' (the
-default) records it in both files under ``vocabulary`` (its table); loading rebuilds the model over
-it and checks it against the run's. Every file is written to a temp name and renamed
+directory) also holds the optimizer state, the torch RNG state, the completed step count and the
+intra-op thread count and torch version it was trained under (:mod:`labelfactory.models.threads`),
+so that resuming continues exactly where the run stopped. A fit stage's *artifact* is a folder with
+the model file ``model.pt`` and ``model.json`` (what the stage reports about the training, with the
+thread count and torch version it ran under) (:func:`save_artifact` / :func:`load_artifact`). A
+model of a vocabulary other than nuScenes' (the default) records it in both files under
+``vocabulary`` (its table); loading rebuilds the model over it and checks it against the run's. Every file is written to a temp name and renamed
 into place (:func:`labelfactory.store.atomic.atomic_path`); unreadable checkpoints are skipped when
 resuming, falling back to the previous good one. A file that cannot be written for lack of space (an
 ``OSError`` ENOSPC/EDQUOT, or torch's writer ``RuntimeError`` such as ``unexpected pos`` with too little
@@ -31,6 +32,7 @@ from labelfactory.errors import StageError
 from labelfactory.models.config import StudentConfig, TeacherConfig
 from labelfactory.models.student import CenterPointStudent
 from labelfactory.models.teacher import BEVTeacher
+from labelfactory.models.threads import provenance
 from labelfactory.store.atomic import atomic_path, free_bytes, out_of_space
 
 log = logging.getLogger(__name__)
@@ -155,11 +157,13 @@ def load_model(path: str | Path) -> Model:
 
 
 def save_artifact(out_dir: str | Path, model: Model, info: dict) -> Path:
-    """Write ``model.pt`` and ``model.json`` (``info`` + the model's kind and config hash)."""
+    """Write ``model.pt`` and ``model.json`` (``info`` + the model's kind and config hash, the thread
+    count in force and the torch version)."""
     out_dir = Path(out_dir)
     path = save_model(model, out_dir / MODEL_FILE)
     config = model.cfg.model_dump(mode="json")
-    meta = {"kind": model.kind, "model_config_hash": canonical_hash(config), **_vocabulary_record(model), **info}
+    meta = {"kind": model.kind, "model_config_hash": canonical_hash(config), **_vocabulary_record(model), **provenance(),
+            **info}
     (out_dir / INFO_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True, default=float) + "\n")
     return path
 
@@ -194,7 +198,8 @@ def list_checkpoints(work_dir: str | Path) -> list[tuple[int, Path]]:
 
 
 def save_checkpoint(work_dir: str | Path, step: int, model: Model, optimizer: torch.optim.Optimizer, keep: int = 2) -> Path:
-    """Write the training state after ``step`` completed steps; keep the newest ``keep`` checkpoints."""
+    """Write the training state after ``step`` completed steps (with :func:`provenance`); keep the newest
+    ``keep`` checkpoints."""
     path = save_torch(
         {
             "format": CHECKPOINT_FORMAT,
@@ -204,6 +209,7 @@ def save_checkpoint(work_dir: str | Path, step: int, model: Model, optimizer: to
             "model": model.state_dict(),
             "optimizer": optimizer.state_dict(),
             "torch_rng": torch.get_rng_state(),
+            **provenance(),
         },
         checkpoint_path(work_dir, step),
     )

@@ -6,12 +6,14 @@
 * ``precision``: ``"fp32"`` (the default: results as pinned by the tests), or ``"bf16"`` /
   ``"fp16"`` autocast of the forward pass and loss (:func:`autocast`); the optimizer step and the
   decoding stay float32/float64.
+* ``threads``: the intra-op CPU thread count of the stage's torch work (1), fixed whatever the
+  host has, since results depend on it (:mod:`labelfactory.models.threads`).
 
-:class:`TorchSection` is the base of the torch stages' config sections: it adds both keys. Each
-is left out of the section's dump while it has its default, so configs that do not set them
-keep their cache keys; ``device`` is placement (like ``run.workers``), ``precision`` a result
-choice, and both enter the cache key once set. :func:`gpu_resources` is the dask resource a
-section asks for: ``{"GPU": 1}`` unless its device is ``"cpu"``.
+:class:`TorchSection` is the base of the torch stages' config sections: it adds the three keys.
+Each is left out of the section's dump while it has its default, so configs that do not set them
+keep their cache keys; ``device`` is placement (like ``run.workers``), ``precision`` and
+``threads`` result choices, and each enters the cache key once set. :func:`gpu_resources` is the
+dask resource a section asks for: ``{"GPU": 1}`` unless its device is ``"cpu"``.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from contextlib import nullcontext
 from typing import Any, Literal
 
 import torch
-from pydantic import field_validator, model_serializer
+from pydantic import Field, field_validator, model_serializer
 
 from labelfactory.config import Section
 from labelfactory.errors import ConfigError
@@ -29,7 +31,7 @@ from labelfactory.errors import ConfigError
 _DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 Precision = Literal["fp32", "bf16", "fp16"]
 _AUTOCAST_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
-_DEFAULTS = {"device": "auto", "precision": "fp32"}
+_DEFAULTS = {"device": "auto", "precision": "fp32", "threads": 1}
 
 
 def check_device_name(name: str, where: str) -> str:
@@ -68,13 +70,15 @@ def gpu_resources(device: str) -> dict[str, float]:
 
 
 class TorchSection(Section):
-    """A torch stage's section: ``device`` (see module doc; ``"auto"``) and ``precision``
-    (``"fp32"``), both left out of the dump at their defaults."""
+    """A torch stage's section: ``device`` (see module doc; ``"auto"``), ``precision``
+    (``"fp32"``) and ``threads`` (1), each left out of the dump at its default."""
 
     #: "auto" (CUDA when present), "cpu", "cuda" or "cuda:N".
     device: str = "auto"
     #: "fp32", or "bf16" / "fp16" autocast of the forward pass and loss.
     precision: Precision = "fp32"
+    #: intra-op CPU threads of the stage's torch work; results depend on the count, not on the host.
+    threads: int = Field(default=1, ge=1)
 
     @field_validator("device")
     @classmethod

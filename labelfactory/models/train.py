@@ -7,7 +7,9 @@ one copy per step, optionally under ``precision`` autocast (:mod:`labelfactory.m
 Reproducibility: the batch order is a function of
 ``(cfg.seed, epoch)`` only, the learning rate a function of the step only, deterministic algorithms
 are switched on for the run, and checkpoints carry the optimizer and RNG states, so an interrupted run
-resumed from its last checkpoint continues exactly as an uninterrupted one (same thread count).
+resumed from its last checkpoint continues exactly as an uninterrupted one. The intra-op thread count
+is the caller's (a stage fixes it, :mod:`labelfactory.models.threads`); a checkpoint written under
+another count is not resumed (:func:`~labelfactory.models.threads.check_resume`).
 """
 
 from __future__ import annotations
@@ -26,11 +28,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from labelfactory.errors import StageError
 from labelfactory.progress import LineProgress
 from labelfactory.models.batch import Batch
-from labelfactory.models.checkpoint import Model, build_model, load_latest_checkpoint, save_checkpoint
+from labelfactory.models.checkpoint import Model, build_model, checkpoint_path, load_latest_checkpoint, save_checkpoint
 from labelfactory.models.config import TrainConfig
 from labelfactory.models.device import Precision, autocast
 from labelfactory.models.history import HistoryLog
 from labelfactory.models.schedule import FrameBatches, training_schedule
+from labelfactory.models.threads import check_resume
 
 BatchSource = Sequence[Batch] | Callable[[int], Batch]
 
@@ -151,6 +154,7 @@ def train(
         Path(work_dir).mkdir(parents=True, exist_ok=True)
         ckpt = load_latest_checkpoint(work_dir, model)
         if ckpt is not None:
+            check_resume(ckpt, str(checkpoint_path(work_dir, int(ckpt["step"]))))
             model.load_state_dict(ckpt["model"])
             optimizer.load_state_dict(ckpt["optimizer"])
             torch.set_rng_state(ckpt["torch_rng"])

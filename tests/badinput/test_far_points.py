@@ -29,8 +29,9 @@ def _far_points(n: int, seed: int = 0) -> np.ndarray:
 
 def test_far_points_are_dropped_and_the_run_equals_the_clean_one(dataset, clean, small_dataset, tmp_path, caplog):
     """150 far points appended to frame 2's sweep: every stage up to gbs gives the clean rows (so
-    ``num_points`` and every proposal's point count are the clean ones), ingest logs the count,
-    and no stage raises a numeric RuntimeWarning (turned into errors here)."""
+    ``num_points`` and every proposal's point count are the clean ones) but for ingest's
+    ``points_dropped`` of that frame, ingest logs the count, and no stage raises a numeric
+    RuntimeWarning (turned into errors here)."""
     k = 2
     lidar = dataset.lidar(k)
     clean_points = dataset.points(k)
@@ -38,6 +39,9 @@ def test_far_points_are_dropped_and_the_run_equals_the_clean_one(dataset, clean,
     with warnings.catch_warnings(), caplog.at_level(logging.WARNING):
         warnings.simplefilter("error", RuntimeWarning)
         got = run_serial(tmp_path / "run", dataset.root, shard_size=2, until=SLOW_STAGE)
+    dropped = dict(zip(got["ingest"]["frame_id"].to_pylist(), got["ingest"]["points_dropped"].to_pylist()))
+    assert dropped == {f: 150 * (f == dataset.frame_ids[k]) for f in dataset.frame_ids}
+    got["ingest"], clean = got["ingest"].drop_columns(["points_dropped"]), {**clean, "ingest": clean["ingest"].drop_columns(["points_dropped"])}
     for stage in map_stages_of(SLOW_STAGE):
         assert same_rows(got[stage], clean[stage], dataset.root, small_dataset), stage
     assert f"150 of {len(clean_points) + 150} points lie farther than {DEFAULT_MAX_RANGE:g} m" in caplog.text
