@@ -3,7 +3,9 @@
 An adapter turns one dataset layout into :class:`~labelfactory.data.frame.Frame` objects in the
 box convention of :mod:`labelfactory.geometry.boxes`. Adapters are cheap to construct (tables
 and index files only; sensor files are touched lazily) and picklable, so every dask worker can
-build its own from the dataset config.
+build its own from the dataset config. A kind whose index should be read once, by the driver
+(nuscenes-info: a pickle), offers ``for_frames(frame_ids)``: the adapter restricted to those frames,
+pickling as their parsed records; a source-stage task carries it (:func:`for_worker`).
 
 Extension by registration: a module of :mod:`labelfactory.data` that defines
 ``ADAPTER = AdapterKind(kind, config_type, build, categories)`` is a dataset kind. Its
@@ -15,6 +17,7 @@ error naming ``dataset.<key>``. Adding a dataset is one new module (plus its tes
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Literal, Protocol, runtime_checkable
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
@@ -115,13 +118,16 @@ class AdapterKind:
 
     ``config_type``: its :class:`DatasetConfig` subclass (``kind`` a one-value Literal).
     ``build(cfg)``: the adapter for a validated config. ``categories``: how its category names
-    become detection classes.
+    become detection classes. ``pickled_index(cfg)``: for a kind whose index is a Python pickle
+    (nuscenes-info), the path of that file: building the adapter unpickles it, so read-only
+    commands judge the source stage by its records while the file is older than them.
     """
 
     kind: str
     config_type: type[DatasetConfig]
     build: Callable[[Any], Adapter]
     categories: CategoryMap
+    pickled_index: Callable[[Any], Path] | None = None
 
 
 def adapter_kinds() -> dict[str, AdapterKind]:
@@ -136,6 +142,20 @@ def _kind_model(kinds: tuple[str, ...]) -> type[BaseModel]:
     if kinds not in _KIND_MODELS:
         _KIND_MODELS[kinds] = create_model("DatasetKind", kind=(Literal[kinds], ...))
     return _KIND_MODELS[kinds]
+
+
+def pickled_index(cfg: DatasetConfig) -> Path | None:
+    """The pickle that building ``cfg``'s adapter would unpickle (:attr:`AdapterKind.pickled_index`), or None."""
+    find = adapter_kinds()[cfg.kind].pickled_index
+    return None if find is None else find(cfg)
+
+
+def for_worker(adapter: Adapter, frame_ids: list[str]) -> Adapter | None:
+    """What a source-stage task over ``frame_ids`` carries to its worker: ``adapter.for_frames(frame_ids)``
+    where the kind offers it (the worker then reads no dataset index), else None (the worker builds
+    its own adapter from the config)."""
+    restrict = getattr(adapter, "for_frames", None)
+    return None if restrict is None else restrict(list(frame_ids))
 
 
 def make_adapter(cfg: DatasetConfig, vocabulary: Vocabulary | None = None) -> Adapter:

@@ -34,13 +34,14 @@ The .pkl is a Python pickle (mmdetection3d stores its infos so), and a plain ``p
 run code. It is read by :func:`labelfactory.data.safe_pickle.load_data_pickle`, which builds only
 builtin containers/scalars and numpy arrays/scalars and refuses any other class with an error
 naming it, before anything of the file is called; the parsed info is cached per process (by
-path, size, mtime and inode), so the driver reads it once per run and each worker process once.
+path, size, mtime and inode). The driver reads it once per run: a source-stage task carries the
+entries of its frames (:meth:`NuScenesInfoAdapter.for_frames`), so no worker opens the file.
 """
 
 from __future__ import annotations
 
-import logging
 import contextlib
+import logging
 from pathlib import Path
 from typing import Literal
 
@@ -91,8 +92,18 @@ class NuScenesInfoAdapter:
         available += sorted({c for e in entries for c in e.get("images", {})} - set(available))
         self.cameras = select_cameras(available, list(cameras), where)
 
-    def __reduce__(self):  # pickle the arguments, not the info file
+    def __reduce__(self):
+        """The full adapter pickles its arguments (unpickled, it reads the info file again); one of
+        :meth:`for_frames` pickles its frames' parsed entries (plain data: nothing is read)."""
+        if self._args is None:
+            return (_restore, (type(self), self.__dict__))
         return (type(self), self._args)
+
+    def for_frames(self, frame_ids: list[str]) -> "NuScenesInfoAdapter":
+        """This adapter restricted to ``frame_ids`` (in that order), for a worker: it pickles as
+        those frames' entries as parsed here, so the worker never opens the info file."""
+        return _restore(type(self), {**self.__dict__, "_entries": {f: self._entry(f) for f in frame_ids},
+                                     "_frames": list(frame_ids), "_args": None})
 
     def _read(self) -> tuple[list[dict], dict[int, str | None]]:
         info = load_data_pickle(self.info_path, "info file")
@@ -315,7 +326,6 @@ def _restore(cls: type, state: dict) -> NuScenesInfoAdapter:
     return adapter
 
 
-
 def _find_info_file(root: Path, info_file: str) -> Path:
     """``info_file`` (absolute, relative to ``root``, or relative to the cwd) or the single ``*.pkl`` under ``root``."""
     if info_file:
@@ -383,4 +393,5 @@ def _build(c: NuScenesInfoConfig) -> NuScenesInfoAdapter:
     return NuScenesInfoAdapter(c.root, c.info_file, c.cameras, c.max_frames, sweeps=c.sweeps)
 
 
-ADAPTER = AdapterKind("nuscenes-info", NuScenesInfoConfig, _build, NUSCENES_CATEGORIES)
+ADAPTER = AdapterKind("nuscenes-info", NuScenesInfoConfig, _build, NUSCENES_CATEGORIES,
+                      pickled_index=lambda c: _find_info_file(Path(c.root).absolute(), c.info_file))

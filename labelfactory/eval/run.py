@@ -29,11 +29,12 @@ from labelfactory.store.run import RunStore
 def table_dir_of(dataset) -> Path | None:
     """The nuScenes table folder the run's ``[dataset]`` reads (kinds backed by the nuScenes
     adapter: ``nuscenes``, ``synthetic``), None for other kinds."""
-    if dataset is None:
-        return None
     from labelfactory.data.adapters import make_adapter
-    from labelfactory.data.nuscenes import NuScenesAdapter
+    from labelfactory.data.nuscenes import NuScenesAdapter, NuScenesConfig
+    from labelfactory.data.synthetic_tables import SyntheticConfig
 
+    if not isinstance(dataset, (NuScenesConfig, SyntheticConfig)):
+        return None  # no tables; building the adapter would read the kind's index (a nuscenes-info .pkl)
     adapter = make_adapter(dataset)
     return adapter.table_dir if isinstance(adapter, NuScenesAdapter) else None
 

@@ -161,8 +161,12 @@ class Runner:
     def _run_shards(self, stage: Stage, plans: list[ShardPlan], todo: list[ShardPlan], result: StageResult) -> None:
         cfg_dict = config_to_dict(self.config)
         artifacts = {n: str(self.store.artifact_dir(n)) for n in stage.inputs if self.stages[n].kind == "fit"}
+        from labelfactory.data.adapters import for_worker
+
+        adapter = self.planner.adapter() if stage.kind == "source" else None  # its index read once, here
         tasks = [ShardTask(str(self.store.root), stage.name, p.shard, p.frames, asdict(p.key), cfg_dict, p.upstream_files,
-                           artifacts, self.config.run.on_error, p.excluded, self._token) for p in todo]
+                           artifacts, self.config.run.on_error, p.excluded, self._token,
+                           for_worker(adapter, p.frames) if adapter is not None else None) for p in todo]
         keys = [f"{stage.name}-{p.shard}-{p.key.config_hash[:8]}-{time.time_ns()}" for p in todo]
         executor = self._executor()
         with self.progress.stage(stage.name, len(plans), done=result.reused) as bar:

@@ -43,6 +43,7 @@ class ShardTask:
     on_error: str = "fail"
     excluded: list[dict] = field(default_factory=list)  # frames failed upstream: {frame_id, error, message}
     run_token: str = ""  # one per Runner.run: worker-side caches never outlive a run
+    adapter: object = None  # source stage: the driver's adapter of these frames (data.adapters.for_worker), or None
 
 
 class FrameFailed(StageError):
@@ -74,9 +75,10 @@ _ADAPTERS: dict[str, object] = {}
 
 
 def _cached_adapter(dataset_cfg, run_token: str, classes_cfg=None):
-    """One adapter per process, run and dataset config: the dataset's tables are parsed once per
-    run on each worker, not once per shard, and never reused by a later run (tables may change).
-    ``classes_cfg``: the run's classes section (its vocabulary names the GT classes)."""
+    """One adapter per process, run and dataset config, for a source task that carries none (a kind
+    without ``for_frames``): the dataset's tables are parsed once per run on each worker, not once
+    per shard, and never reused by a later run (tables may change). ``classes_cfg``: the run's
+    classes section (its vocabulary names the GT classes)."""
     from labelfactory.config import canonical_hash
     from labelfactory.data import adapters
 
@@ -92,7 +94,7 @@ def _frame_source(task: ShardTask, cfg, stage: Stage, source: str):
     """Callable frame_id -> Frame: the dataset adapter for the source stage, the source stage's
     rows (the frame index) otherwise."""
     if stage.kind == "source":
-        return _cached_adapter(cfg.dataset, task.run_token, cfg.classes).load
+        return (task.adapter or _cached_adapter(cfg.dataset, task.run_token, cfg.classes)).load
     from labelfactory.data.rows import frame_from_row
     from labelfactory.schemas import FRAMES
 
