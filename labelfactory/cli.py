@@ -188,25 +188,6 @@ def _execute(runner, config_path: Path | None, **selection) -> None:
         err_console.print(line, highlight=False, markup=False, soft_wrap=True)
 
 
-def _status_plans(runner) -> tuple[dict, str | None]:
-    """The plans ``status`` shows, and a note when the source stage was judged by its records: where
-    building the dataset adapter would unpickle the dataset's index (nuscenes-info) and that file
-    is older than the source stage's records, nothing is unpickled; otherwise a run's plans."""
-    from labelfactory.data.adapters import pickled_index
-
-    try:
-        index = pickled_index(runner.config.dataset)
-    except LabelFactoryError:
-        index = None  # planning names the problem
-    source = runner.dag.source
-    recs = runner.store.records(source)
-    if index is None or not recs or index.stat().st_mtime >= min(r.created for r in recs.values()):
-        return runner.plan(), None
-    return runner.planner.plan_for_reading(runner.dag.order), (
-        f"{source} is judged by its records: {index.name} is older than them and was not read "
-        "(`labelfactory run` reads it and checks the sensor files)")
-
-
 @app.command()
 @handle_errors
 def status(config: ConfigOpt = None, set_: SetOpt = None):
@@ -219,7 +200,7 @@ def status(config: ConfigOpt = None, set_: SetOpt = None):
     if pending:
         console.print(f"run {cfg.run.dir}: {pending}", highlight=False, markup=False, soft_wrap=True)
         return
-    plans, note = _status_plans(runner)
+    plans = runner.plan()
     table = Table(title=f"run {cfg.run.dir}")
     for col in ("stage", "done", "total", "stale", "failed", "why stale"):
         table.add_column(col)
@@ -229,8 +210,6 @@ def status(config: ConfigOpt = None, set_: SetOpt = None):
         reasons = sorted({p.reason for p in ps if not p.fresh})
         table.add_row(name, str(done), str(len(ps)), str(len(ps) - done), str(failed), ", ".join(reasons))
     console.print(table)
-    if note:
-        console.print(f"note: {note}", highlight=False, markup=False, soft_wrap=True)
     for line in _failure_lines(runner.store, plans):
         console.print(f"failed: {line}", highlight=False, markup=False, soft_wrap=True)
     from labelfactory.summary import dropped_lines
@@ -367,6 +346,22 @@ def experiment_ablation(
     cfg = _load(config, set_)
     result = run_ablation(cfg, out_dir=out, console=err_console)
     typer.echo(result.markdown if hasattr(result, "markdown") else result.paths["markdown"].read_text())
+
+
+@experiment_app.command("seeds")
+@handle_errors
+def experiment_seeds(
+    report: Annotated[str, typer.Argument(help="the report to spread: pool or ablation")],
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    seeds: Annotated[str, typer.Option("--seeds", help="seeds of the learned stages, comma-separated")] = "0,1,2",
+    out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/seeds)")] = None,
+):
+    """A learned result over several seeds (nested runs RUN/seeds/seed-S): mean ± spread per cell."""
+    from labelfactory.experiments.seeds import parse_seeds, run_seeds
+
+    cfg = _load(config, set_)
+    typer.echo(run_seeds(cfg, report, parse_seeds(seeds), out_dir=out, console=err_console).markdown)
 
 
 @app.command("eval")
