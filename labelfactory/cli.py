@@ -188,6 +188,25 @@ def _execute(runner, config_path: Path | None, **selection) -> None:
         err_console.print(line, highlight=False, markup=False, soft_wrap=True)
 
 
+def _status_plans(runner) -> tuple[dict, str | None]:
+    """The plans ``status`` shows, and a note when the source stage was judged by its records: where
+    building the dataset adapter would unpickle the dataset's index (nuscenes-info) and that file
+    is older than the source stage's records, nothing is unpickled; otherwise a run's plans."""
+    from labelfactory.data.adapters import pickled_index
+
+    try:
+        index = pickled_index(runner.config.dataset)
+    except LabelFactoryError:
+        index = None  # planning names the problem
+    source = runner.dag.source
+    recs = runner.store.records(source)
+    if index is None or not recs or index.stat().st_mtime >= min(r.created for r in recs.values()):
+        return runner.plan(), None
+    return runner.planner.plan_for_reading(runner.dag.order), (
+        f"{source} is judged by its records: {index.name} is older than them and was not read "
+        "(`labelfactory run` reads it and checks the sensor files)")
+
+
 @app.command()
 @handle_errors
 def status(config: ConfigOpt = None, set_: SetOpt = None):
@@ -200,7 +219,7 @@ def status(config: ConfigOpt = None, set_: SetOpt = None):
     if pending:
         console.print(f"run {cfg.run.dir}: {pending}", highlight=False, markup=False, soft_wrap=True)
         return
-    plans = runner.plan()
+    plans, note = _status_plans(runner)
     table = Table(title=f"run {cfg.run.dir}")
     for col in ("stage", "done", "total", "stale", "failed", "why stale"):
         table.add_column(col)
@@ -210,6 +229,8 @@ def status(config: ConfigOpt = None, set_: SetOpt = None):
         reasons = sorted({p.reason for p in ps if not p.fresh})
         table.add_row(name, str(done), str(len(ps)), str(len(ps) - done), str(failed), ", ".join(reasons))
     console.print(table)
+    if note:
+        console.print(f"note: {note}", highlight=False, markup=False, soft_wrap=True)
     for line in _failure_lines(runner.store, plans):
         console.print(f"failed: {line}", highlight=False, markup=False, soft_wrap=True)
     from labelfactory.summary import dropped_lines
