@@ -111,6 +111,9 @@ class TeacherStageConfig(TorchSection):
     local_jitter: LocalJitter = LocalJitter()
     #: seed of the weight initialisation and of the local jitter.
     seed: int = 0
+    #: processes that build training batches ahead of the step (0 = in the training process; the
+    #: weights are the same for any count; left out of the cache key at 0).
+    loader_workers: int = Field(default=0, ge=0, exclude_if=lambda v: v == 0)
 
 
 @dataclass
@@ -199,7 +202,7 @@ def fit(ctx: FitContext[TeacherStageConfig]) -> None:
     model, schedule, log = fit_items(
         mcfg, items, lambda it: make_sample(it.frame, spec, it.boxes, it.classes, local=it.local),
         frames_per_batch=cfg.frames_per_batch, train_cfg=cfg.train, epochs=cfg.epochs, seed=cfg.seed, work_dir=ctx.work_dir,
-        device=cfg.torch_device("teacher"), precision=cfg.precision)
+        device=cfg.torch_device("teacher"), precision=cfg.precision, loader_workers=cfg.loader_workers)
     calibration = transfer_calibration(model, items, lambda it: make_sample(it.frame, spec, local=it.local),
                                        cfg.frames_per_batch)
     if calibration is not None:

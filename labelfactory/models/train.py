@@ -14,9 +14,10 @@ another count is not resumed (:func:`~labelfactory.models.threads.check_resume`)
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -32,6 +33,7 @@ from labelfactory.models.checkpoint import Model, build_model, checkpoint_path, 
 from labelfactory.models.config import TrainConfig
 from labelfactory.models.device import Precision, autocast
 from labelfactory.models.history import HistoryLog
+from labelfactory.models.loader import step_batches
 from labelfactory.models.schedule import FrameBatches, training_schedule
 from labelfactory.models.threads import check_resume
 
@@ -134,6 +136,7 @@ def train(
     stop_after: int | None = None,
     device: torch.device | str = "cpu",
     precision: Precision = "fp32",
+    loader_workers: int = 0,
 ) -> TrainResult:
     """Train ``model`` in place for ``cfg.steps`` steps (resuming from ``work_dir``'s last good checkpoint).
 
@@ -143,7 +146,9 @@ def train(
     ``on_step(step, parts)`` is called after every step.
     ``stop_after``: stop after this many completed steps (a deliberate interruption, for tests and
     time-boxed runs); the schedule still spans ``cfg.steps``. ``device`` / ``precision``: where the
-    steps run and their autocast (module doc). The model is left in eval mode, on ``device``.
+    steps run and their autocast (module doc). ``loader_workers``: batches built in that many worker
+    processes ahead of the step (:func:`~labelfactory.models.loader.step_batches`; 0 = here, when
+    asked; the results are the same). The model is left in eval mode, on ``device``.
     """
     device = torch.device(device)
     model.to(device)
@@ -167,11 +172,13 @@ def train(
     end = cfg.steps if stop_after is None else min(cfg.steps, stop_after)
     result = TrainResult(steps=start, resumed_from=resumed)
     name = getattr(model, "kind", "model")
-    with deterministic(), _progress_bar(progress, cfg.steps, start, name) as (bar, task):
-        for step in range(start, end):
+    source = batches if callable(batches) else functools.partial(batch_for_step, batches, seed=cfg.seed)
+    built = step_batches(source, start, end, workers=loader_workers, seed=cfg.seed, pin_memory=device.type == "cuda")
+    with deterministic(), _progress_bar(progress, cfg.steps, start, name) as (bar, task), closing(built):
+        for step, host_batch in zip(range(start, end), built):
             for group in optimizer.param_groups:
                 group["lr"] = cfg.lr * lr_factor(step, cfg)
-            batch = batch_for_step(batches, step, cfg.seed).to(device)
+            batch = host_batch.to(device)
             with autocast(device, precision):
                 loss, named = model.training_loss(batch, step)
             parts = {k: float(v) for k, v in named.items()}
@@ -203,17 +210,20 @@ def train(
 def fit_items(
     model_cfg, items: Sequence, build: Callable, *, frames_per_batch: int, train_cfg: TrainConfig, epochs: float,
     seed: int, work_dir: str | Path, device: torch.device | str = "cpu", precision: Precision = "fp32",
+    loader_workers: int = 0,
 ) -> tuple[Model, TrainConfig, HistoryLog]:
     """A fit stage's training: the model of ``model_cfg`` built with ``seed`` and trained in place on
     ``items`` (``build(item)`` makes an item's sample; ``frames_per_batch`` items per step,
     :class:`~labelfactory.models.schedule.FrameBatches` seeded by ``train_cfg.seed``) for ``epochs``
     passes, at most ``train_cfg.steps`` steps (:func:`~labelfactory.models.schedule.training_schedule`),
     resumable from ``work_dir``, where the losses are logged too, with progress on stderr (a bar on a
-    terminal, steady lines elsewhere), on ``device`` at ``precision`` (:func:`train`). Returns the model
+    terminal, steady lines elsewhere), on ``device`` at ``precision``, the samples built by
+    ``loader_workers`` processes (:func:`train`). Returns the model
     (on ``device``), the schedule it ran and the loss log."""
     batches = FrameBatches(items, build, frames_per_batch, train_cfg.seed)
     schedule = training_schedule(train_cfg, epochs, batches.batches_per_epoch)
     model = build_model(model_cfg, seed=seed)
     log = HistoryLog(work_dir)
-    train(model, batches, schedule, work_dir=work_dir, progress=True, on_step=log, device=device, precision=precision)
+    train(model, batches, schedule, work_dir=work_dir, progress=True, on_step=log, device=device, precision=precision,
+          loader_workers=loader_workers)
     return model, schedule, log
