@@ -22,7 +22,7 @@ from labelfactory.schemas import PROPOSALS
 
 def run_frame(ctx: FrameContext[DiscoveryConfig]) -> pa.Table:
     frame = ctx.frame
-    return discover_frame(frame.points(), frame.cameras, ctx.inputs["detect2d"], ctx.section)
+    return discover_frame(frame.with_sweeps(ctx.section.sweeps).points(), frame.cameras, ctx.inputs["detect2d"], ctx.section)
 
 
 STAGE = Stage(name="discovery", version="2", kind="map", config_type=DiscoveryConfig, inputs=("ingest", "detect2d"),

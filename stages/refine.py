@@ -31,6 +31,7 @@ from pydantic import Field
 
 from labelfactory.classes import CLASSES
 from labelfactory.boxes import Boxes
+from labelfactory.data.sweep_choice import SweepChoice
 from labelfactory.models import InputSpec, collate, make_local_queries, make_sample, predict
 from labelfactory.models.checkpoint import load_artifact
 from labelfactory.models.device import TorchSection, autocast, gpu_resources
@@ -41,7 +42,7 @@ from labelfactory.schemas import LABELS
 from labelfactory.schemas.codecs import labels_table, read_boxes
 
 
-class RefineConfig(TorchSection):
+class RefineConfig(TorchSection, SweepChoice):
     """How the teacher's boxes become rows (module doc); the teacher runs on ``device``
     (:mod:`labelfactory.models.device`)."""
 
@@ -105,7 +106,7 @@ def run_frame(ctx: FrameContext[RefineConfig]) -> pa.Table:
     teacher, spec, unseen = ctx.state
     proposals = read_boxes(ctx.inputs["gbs"], source="gbs")
     with autocast(model_device(teacher), cfg.precision):
-        pred = teacher_pass(teacher, spec, ctx.frame, proposals)  # only the unseen-class rows are written
+        pred = teacher_pass(teacher, spec, ctx.frame.with_sweeps(cfg.sweeps), proposals)  # only the unseen-class rows are written
     classes = teacher.cfg.vocabulary.classes
     parts = [global_rows(ctx.frame_id, pred.detections, unseen, cfg, classes)]
     is_unseen = np.isin(proposals.classes, [classes[i] for i in unseen])

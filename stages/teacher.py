@@ -36,6 +36,7 @@ from rich.progress import track
 from labelfactory.classes import NUSCENES, Vocabulary
 from labelfactory.config import Section, canonical_hash
 from labelfactory.data.frame import Frame
+from labelfactory.data.sweep_choice import SweepChoice
 from labelfactory.errors import StageError
 from labelfactory.geometry.boxes import normalize_yaw
 from labelfactory.boxes import Boxes
@@ -88,7 +89,7 @@ class LocalJitter(Section):
     flip: float = Field(default=0.25, ge=0.0, le=1.0)
 
 
-class TeacherStageConfig(TorchSection):
+class TeacherStageConfig(TorchSection, SweepChoice):
     """``model``/``train``: the network and the loop (``epochs`` passes over the training frames, at
     most ``train.steps`` steps; 0 = exactly ``train.steps``). ``pseudo_min_score``: unseen GBS
     proposals at or above it join the global targets (0.2: on a separate development dataset,
@@ -200,10 +201,10 @@ def fit(ctx: FitContext[TeacherStageConfig]) -> None:
     spec = InputSpec.for_teacher(mcfg)
     items = training_items(ctx, cfg)
     model, schedule, log = fit_items(
-        mcfg, items, lambda it: make_sample(it.frame, spec, it.boxes, it.classes, local=it.local),
+        mcfg, items, lambda it: make_sample(it.frame.with_sweeps(cfg.sweeps), spec, it.boxes, it.classes, local=it.local),
         frames_per_batch=cfg.frames_per_batch, train_cfg=cfg.train, epochs=cfg.epochs, seed=cfg.seed, work_dir=ctx.work_dir,
         device=cfg.torch_device("teacher"), precision=cfg.precision, loader_workers=cfg.loader_workers)
-    calibration = transfer_calibration(model, items, lambda it: make_sample(it.frame, spec, local=it.local),
+    calibration = transfer_calibration(model, items, lambda it: make_sample(it.frame.with_sweeps(cfg.sweeps), spec, local=it.local),
                                        cfg.frames_per_batch)
     if calibration is not None:
         model.set_transfer(calibration)

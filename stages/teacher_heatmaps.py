@@ -14,6 +14,7 @@ from __future__ import annotations
 import pyarrow as pa
 from pydantic import Field
 
+from labelfactory.data.sweep_choice import SweepChoice
 from labelfactory.models import InputSpec, collate, make_sample, predict
 from labelfactory.models.checkpoint import load_artifact
 from labelfactory.models.device import TorchSection, autocast, gpu_resources
@@ -23,7 +24,7 @@ from labelfactory.runtime.stage import FrameContext, Stage
 from labelfactory.schemas import HEATMAP_PROPOSALS
 
 
-class TeacherHeatmapsConfig(TorchSection):
+class TeacherHeatmapsConfig(TorchSection, SweepChoice):
     """``k``: proposals per frame (HPD's K); ``min_score``: drop peaks at or below this confidence.
     The teacher runs on ``device`` (:mod:`labelfactory.models.device`)."""
 
@@ -41,7 +42,7 @@ def run_frame(ctx: FrameContext[TeacherHeatmapsConfig]) -> pa.Table:
     cfg = ctx.section
     teacher, spec = ctx.state
     with autocast(model_device(teacher), cfg.precision):
-        pred = predict(teacher, collate([make_sample(ctx.frame, spec)]), num_proposals=cfg.k)[0]
+        pred = predict(teacher, collate([make_sample(ctx.frame.with_sweeps(cfg.sweeps), spec)]), num_proposals=cfg.k)[0]
     return pred.proposals.to_table(ctx.frame_id, cfg.min_score, teacher.cfg.vocabulary.classes)
 
 

@@ -8,7 +8,7 @@ beyond ``dataset.max_range`` (default: the format's ``max_range``) are dropped t
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -156,6 +156,29 @@ class Frame:
             return key, np.zeros(key.shape[0])
         past = [load_points(s.lidar_path, self.lidar_format, self.max_range) for s in self.sweeps]
         return accumulate(key, self.timestamp, self.sweeps, past)
+
+    def with_sweeps(self, sweeps: int | None) -> "Frame":
+        """This frame reading only its newest ``sweeps`` LiDAR clouds: the keyframe and the
+        ``sweeps - 1`` past sweeps of smallest time lag (fewer where the frame holds fewer), for a
+        stage's ``sweeps`` key. None or ``nsweeps``: the frame itself; 1: the keyframe file alone,
+        as read with ``dataset.sweeps = 1`` (no ``remove_close``).
+
+        Raises :class:`DataError` when ``sweeps`` is below 1 or above ``nsweeps`` (the past sweeps
+        the dataset did not accumulate are not there to read)."""
+        if sweeps is None or int(sweeps) == self.nsweeps:
+            return self
+        k = int(sweeps)
+        where = f"frame {self.frame_id}"
+        if k < 1:
+            raise DataError(f"a stage's sweeps must be >= 1 (it counts the keyframe), got {k}", where=where,
+                            fix="set the stage's sweeps key (e.g. gbs.sweeps) to 1 or more, or unset it")
+        if k > self.nsweeps:
+            raise DataError(f"a stage asks for {k} LiDAR sweeps but the dataset accumulates dataset.sweeps = "
+                            f"{self.nsweeps}", where=where,
+                            fix=f"raise dataset.sweeps to {k}, or set the stage's sweeps key (e.g. gbs.sweeps) "
+                                f"to at most {self.nsweeps} (unset: all of them)")
+        newest = sorted(range(len(self.sweeps)), key=lambda i: -self.sweeps[i].timestamp)[: k - 1]
+        return replace(self, nsweeps=k, sweeps=tuple(self.sweeps[i] for i in sorted(newest)))
 
 
 def load_points(path: str | Path, fmt: str, max_range: float | None = None) -> np.ndarray:

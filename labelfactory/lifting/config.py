@@ -25,7 +25,7 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 
 from labelfactory.classes import COMMON_SIZE_PRIORS, NUSCENES_MEAN_SIZES, Vocabulary
-from labelfactory.config import Section
+from labelfactory.data.sweep_choice import SweepChoice
 from labelfactory.lifting.search_params import SearchParams
 from labelfactory.lifting.gbs_fnp import FnPParams
 from labelfactory.lifting.ground import GroundParams
@@ -51,9 +51,13 @@ PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
-class GBSConfig(Section):
+class GBSConfig(SweepChoice):
     """The ``gbs`` section: lift every 2D detection to a 3D box from LiDAR geometry alone."""
 
+    #: LiDAR clouds read per frame: 1 = the keyframe alone (past sweeps smear moving objects and
+    #: do not help static ones: ``bench/sweeps.py``), k = the keyframe and its k - 1 newest past
+    #: sweeps (k at most dataset.sweeps). Left out of the cache key at 1.
+    sweeps: int = Field(default=1, ge=1, exclude_if=lambda v: v == 1)
     #: the lifting algorithm and its shared defaults: "default" (ours) or "fnp" (Find n' Propagate).
     preset: Literal["default", "fnp"] = "default"
     #: detections scoring below this are not lifted.
@@ -113,7 +117,7 @@ class GBSConfig(Section):
         return self.size_priors[class_name]
 
 
-class DiscoveryConfig(Section):
+class DiscoveryConfig(SweepChoice):
     """The ``discovery`` section: class-agnostic, prior-free boxes from multi-scale clustering of
     the non-ground LiDAR returns inside each 2D box's frustum (OP3Det-style)."""
 

@@ -10,12 +10,22 @@ import pytest
 
 from tests.data.data_fixture_paths import KITTI, NUSCENES_DEMO
 from tests.data.nuscenes_table_builder import BuiltTables, build_tables
+from tests.data.sweep_tables import add_sweeps
 
 
 @pytest.fixture(scope="session")
 def nuscenes_tables(tmp_path_factory) -> BuiltTables:
     """Read-only official-layout v1.0 table set built from the real demo frame (do not modify)."""
     return build_tables(NUSCENES_DEMO, tmp_path_factory.mktemp("nuscenes_tables"))
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory) -> BuiltTables:
+    """The real-calibration table set with 3 non-keyframe sweeps before the current keyframe (one per
+    test module)."""
+    built = build_tables(NUSCENES_DEMO, tmp_path_factory.mktemp("sweeps") / "nuscenes")
+    add_sweeps(built)
+    return built
 
 
 @pytest.fixture

@@ -15,17 +15,8 @@ from labelfactory.data.nuscenes import NuScenesAdapter
 from labelfactory.data.rows import frame_from_row, frame_to_row, frames_table
 from labelfactory.data.sweeps import Sweep, accumulate, remove_close
 from labelfactory.errors import ConfigError, DataError
-from tests.data.data_fixture_paths import KITTI, NUSCENES_DEMO
-from tests.data.nuscenes_table_builder import build_tables
-from tests.data.sweep_tables import add_sweeps, devkit_multisweep
-
-
-@pytest.fixture(scope="module")
-def swept(tmp_path_factory):
-    """The real-calibration table set with 3 non-keyframe sweeps before the current keyframe."""
-    built = build_tables(NUSCENES_DEMO, tmp_path_factory.mktemp("sweeps") / "nuscenes")
-    add_sweeps(built)
-    return built
+from tests.data.data_fixture_paths import KITTI
+from tests.data.sweep_tables import devkit_multisweep
 
 
 def _adapter(built, sweeps: int) -> NuScenesAdapter:

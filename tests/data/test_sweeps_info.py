@@ -10,17 +10,9 @@ from labelfactory.data.adapters import DatasetConfig, make_adapter
 from labelfactory.data.frame import load_points
 from labelfactory.errors import DataError
 from tests.data.data_fixture_paths import NUSCENES_DEMO
-from tests.data.nuscenes_table_builder import build_tables
-from tests.data.sweep_tables import add_sweeps, devkit_multisweep, write_swept_info
+from tests.data.sweep_tables import devkit_multisweep, write_swept_info
 
 TOKEN = "ca9a282c9e77460f8360f564131a8af5"
-
-
-@pytest.fixture(scope="module")
-def swept(tmp_path_factory):
-    built = build_tables(NUSCENES_DEMO, tmp_path_factory.mktemp("info-sweeps") / "nuscenes")
-    add_sweeps(built)
-    return built
 
 
 def _info_adapter(root, sweeps: int, info_file: str = ""):
