@@ -69,7 +69,7 @@ def test_k_reads_the_newest_k_sweeps(stage, frames, camera):
     every = _run(stage, swept, camera, sweeps=3)
     assert max(every.column("num_points").to_pylist()) > max(_run(stage, key_only, camera).column("num_points").to_pylist())
     newest = Frame("f", "s", KEY_TIME, swept.lidar_path, "kitti_bin", swept.cameras, nsweeps=2, sweeps=swept.sweeps[:1])
-    assert _run(stage, swept, camera, sweeps=2).equals(_run(stage, newest, camera))
+    assert _run(stage, swept, camera, sweeps=2).equals(_run(stage, newest, camera, sweeps=2))
 
 
 @pytest.mark.parametrize("stage", ["gbs", "discovery", "teacher", "refine", "teacher_heatmaps"])
