@@ -14,11 +14,16 @@ torch) are reseeded from ``(seed, step)`` before each batch is built, and the lo
 seed comes from a generator seeded by ``seed``, so the training process's torch RNG is not
 touched. A :class:`~labelfactory.errors.LabelFactoryError` raised while a worker builds a batch is
 raised here unchanged (same type, ``where`` and ``fix``), as on the in-process path. ``batches``
-and what it holds must be picklable when the start method is not ``fork``.
+and what it holds must be picklable when the start method is not ``fork``. A daemonic process
+(a dask worker under its nanny, where a fit stage that asks for a GPU trains) cannot start
+worker processes: there the batches are built in-process, with a warning that names the dask
+setting that allows them (``distributed.worker.daemon: false``).
 """
 
 from __future__ import annotations
 
+import logging
+import multiprocessing
 import random
 from dataclasses import dataclass
 from typing import Callable, Iterator, TypeVar
@@ -30,6 +35,7 @@ from torch.utils.data import DataLoader, Dataset
 from labelfactory.errors import LabelFactoryError
 
 T = TypeVar("T")
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -77,6 +83,11 @@ def step_batches(batches: Callable[[int], T], start: int, end: int, *, workers: 
     host tensors, for copies to a CUDA device."""
     if workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers}")
+    if workers and multiprocessing.current_process().daemon:
+        log.warning(f"{multiprocessing.current_process().name} is a daemonic process and cannot start {workers} batch "
+                    "loader worker(s): building the batches in-process (the same results, slower); start dask workers "
+                    "with DASK_DISTRIBUTED__WORKER__DAEMON=False to allow them")
+        workers = 0
     if workers == 0 or end <= start:
         yield from (batches(step) for step in range(start, end))
         return
