@@ -5,7 +5,7 @@
   observation weighted by ``score * (1 + LiDAR points in the box)``; then the footprint shrinks to
   the extent of the returns pooled over the track's frames where a face spanning that axis was
   seen (:func:`footprint_from_returns`: the observed boxes carry their class's size prior, which
-  no median of them can correct).
+  no median of them can correct); a track of one box takes the footprint of its own returns.
 * **Motion**: the centres are RTS-smoothed with the constant-velocity filter over every frame of
   the lifetime (gap frames get interpolated states); each centre's noise is ``meas_std`` times
   :func:`centre_noise` of its score (a weak box, e.g. a low-score teacher detection, moves the

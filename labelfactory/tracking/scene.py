@@ -6,6 +6,8 @@ and returns the refined rows plus the boxes the tracks add, each with ``track_id
 ``changed`` (the fields the track changed: ``size``, ``yaw``, ``center``, ``velocity``,
 ``score``, ``class``, or ``added`` for a new box). Boxes are associated and refined in the global
 frame (:mod:`labelfactory.tracking.world`) and written back in the LiDAR frame of their frame.
+A track too short to fit keeps its box but takes the size its returns show (one size per rigid
+object, of one observation).
 """
 
 from __future__ import annotations
@@ -107,6 +109,8 @@ def track_scene(frames: SceneFrames, pseudo: Boxes, others: Boxes, scene_id: str
                     scores[r] = score
                     changed[r].append("score")
         if len(rows) < max(assoc.confirm_hits, 2):
+            _refit_single_size(rows, frame_of, frames, boxes_g, boxes, points, recall.ground_clearance, refine,
+                               changed)
             continue
         fit = fit_track(frames.times, frame_of[rows], boxes_g[rows], weights[rows], model, refine,
                         pseudo.scores[rows])
@@ -174,6 +178,23 @@ def _refit_size(fit: TrackFit, rows: np.ndarray, frame_of: np.ndarray, frames: S
         fit.boxes[:, 5] = new
     l, w = float(fit.boxes[0, 3]), float(fit.boxes[0, 4])
     fit.boxes[:, 3], fit.boxes[:, 4] = footprint_from_returns(local_xy, l, w, cfg)
+
+
+def _refit_single_size(rows: np.ndarray, frame_of: np.ndarray, frames: SceneFrames, boxes_g: np.ndarray,
+                       boxes: np.ndarray, points, clearance: float, cfg: RefinementConfig,
+                       changed: list[list[str]]) -> None:
+    """A track too short to fit keeps its boxes but takes the size its own returns show
+    (:func:`_refit_size` over a track of that box alone; centre x, y and yaw kept, in place)."""
+    for r in rows:
+        k = int(frame_of[r])
+        fit = TrackFit(frames=np.array([k]), boxes=boxes_g[r : r + 1].copy(), velocity=np.zeros((1, 2)), moving=False)
+        _refit_size(fit, np.array([r]), frame_of, frames, points, clearance, cfg)
+        new = to_lidar(fit.boxes, frames.poses[k])[0]
+        if abs(new[2] - boxes[r, 2]) > _EPS["center"]:
+            changed[r].append("center")  # a raised height keeps the bottom
+        if np.abs(new[3:6] - boxes[r, 3:6]).max() > _EPS["size"]:
+            changed[r].append("size")
+        boxes[r, 2:6] = new[2:6]
 
 
 def _apply(fit: TrackFit, rows: np.ndarray, frame_of: np.ndarray, frames: SceneFrames, boxes: np.ndarray,

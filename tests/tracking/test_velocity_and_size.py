@@ -7,10 +7,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from labelfactory.boxes import Boxes, object_array
+from labelfactory.tracking.association import AssociationConfig
 from labelfactory.tracking.kalman import MotionModel, smooth
 from labelfactory.tracking.refinement import (RefinementConfig, centre_noise, fit_track, footprint_from_returns,
                                               off_track, robust_smooth)
-from tests.tracking.sequences import DT
+from labelfactory.tracking.recall import RecallConfig
+from labelfactory.tracking.scene import SceneFrames, track_scene
+from tests.tracking.sequences import DT, ego_poses, no_gt
 
 V = np.array([6.0, 2.0])  # m/s
 
@@ -106,3 +110,25 @@ def test_the_footprint_shrinks_to_the_returns_and_truncated_frames_do_not_pull_i
     big = _side(8.0, 3.0, 40, rng)
     assert footprint_from_returns([big], 7.2, 2.6, cfg) == (7.2, 2.6), "never grows"
     assert footprint_from_returns([full], 7.2, 2.6, RefinementConfig(refit_footprint=False)) == (7.2, 2.6)
+
+
+def test_a_box_seen_once_takes_the_footprint_of_its_returns():
+    rng = np.random.default_rng(3)
+    xy = _side(6.8, 2.45, 400, rng) + [10.0, 4.0]  # the truck's returns (LiDAR frame), its box the prior
+    pts = np.c_[xy, rng.uniform(0.3, 2.8, len(xy)), np.zeros(len(xy))].astype(np.float32)
+    frames = SceneFrames(["f0", "f1"], np.array([0.0, DT]), ego_poses(2), lambda k: pts if k == 0 else pts[:0])
+    box = Boxes(np.array([[10.0, 4.0, 1.5, 7.2, 2.6, 3.0, 0.0]]), ids=object_array(["pool:0"]),
+                frame_ids=object_array(["f0"]), classes=object_array(["truck"]), scores=np.array([0.6]),
+                sources=object_array(["local"]), parents=object_array([["p0"]]), velocity=np.full((1, 2), np.nan))
+
+    def run(**refine):
+        out, _ = track_scene(frames, box, no_gt(), "s", AssociationConfig(), RefinementConfig(**refine), RecallConfig())
+        return out
+
+    out = run()
+    np.testing.assert_allclose(out.boxes[0, 3:5], [6.8, 2.45], atol=0.1)
+    np.testing.assert_allclose(out.boxes[0, :2], [10.0, 4.0])
+    assert "size" in out.changed[0]
+    kept = run(refit_footprint=False, refit_height=False)
+    np.testing.assert_allclose(kept.boxes[0], box.boxes[0])
+    assert "size" not in kept.changed[0]
