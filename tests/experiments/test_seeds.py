@@ -9,6 +9,7 @@ import math
 import pytest
 import torch
 
+from labelfactory.config import load_config
 from labelfactory.experiments.seeds import SEED_KEYS, learned_stages, run_seeds, spread, spread_markdown
 from labelfactory.runtime.runner import Runner
 from labelfactory.store.run import RunStore
@@ -51,3 +52,18 @@ def test_pool_over_two_seeds_shares_the_unlearned_stages_and_retrains_the_rest(m
     md = result.paths["markdown"].read_text()
     assert md == result.markdown and "| fused | " in md and " ± " in md and ", ".join(SEED_KEYS) in md
     assert json.loads(result.paths["json"].read_text())["seeds"] == [0, 1]
+
+
+def test_ablation_over_two_seeds_gives_every_variant_a_spread(make_config, tmp_path):
+    cfg = make_config(*tiny_overrides(), "holdout.val_fraction=0.34", run_dir=tmp_path / "run")
+    result = run_seeds(cfg, "ablation", [3, 4])  # neither is the run's own seed (0): two nested runs
+    assert sorted(result.runs.values()) == [tmp_path / "run" / "seeds" / f"seed-{s}" for s in (3, 4)]
+    rows = result.summary["rows"]
+    assert list(rows) == ["(a) seen GT", "(b) + GBS", "(c) + fused pool", "(d) + pool + HPD"]
+    for seed, run in result.runs.items():  # each seed's variants trained with that seed
+        own = json.loads((RunStore(run).reports_dir("ablation") / "ablation.json").read_text())
+        assert [v["mAP"] for v in own["variants"]] == [rows[label]["mAP"]["values"][str(seed)] for label in rows]
+        variant = load_config(run / "ablation" / "d_pool_hpd" / "config.toml")
+        seeds = (variant.teacher.seed, variant.teacher.train.seed, variant.student.seed, variant.student.train.seed)
+        assert seeds == (seed,) * 4
+    assert "x100" in result.markdown and "| (d) + pool + HPD | " in result.markdown
