@@ -152,9 +152,11 @@ def all_class_rectification(run_dir: Path, frames_tbl: pa.Table, gbs: pa.Table, 
 def rectify_all_classes(run_dir: Path, frames_tbl: pa.Table, gbs: pa.Table, frames: list[str]) -> pa.Table:
     """The frozen teacher's local rectification of *every* GBS box of ``frames`` (``labels`` rows,
     source ``local``), seen classes included — ``refine`` writes unseen-class rows only. One
-    forward pass per frame with refine's query set, so unseen rows equal refine's."""
+    forward pass per frame with refine's query set under its default thread count, so unseen rows
+    equal refine's (at ``refine.threads`` = 1)."""
     from labelfactory.models import InputSpec
     from labelfactory.models.checkpoint import load_artifact
+    from labelfactory.models.threads import torch_threads
     from labelfactory.stages.refine import RefineConfig, local_rows, teacher_pass
 
     teacher = load_artifact({"teacher": RunStore(run_dir).artifact_dir("teacher")}, "teacher", "teacher")
@@ -169,7 +171,8 @@ def rectify_all_classes(run_dir: Path, frames_tbl: pa.Table, gbs: pa.Table, fram
         if t.num_rows == 0:
             continue
         proposals = read_boxes(t, source="gbs")
-        pred = teacher_pass(teacher, spec, frame_from_row(row), proposals)
+        with torch_threads(RefineConfig().threads):
+            pred = teacher_pass(teacher, spec, frame_from_row(row), proposals)
         parts.append(local_rows(row["frame_id"], proposals, pred.refined, every_class, RefineConfig()))
     return pa.concat_tables(parts) if parts else LABELS.empty_table()
 

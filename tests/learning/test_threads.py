@@ -3,7 +3,8 @@
 The teacher and the student are trained twice, in subprocesses under ``OMP_NUM_THREADS`` 1 and 2
 (the count torch starts with), by the stages' own ``fit``: their ``threads`` (default 1) must make
 the weights bit-identical. The inference stages (refine, teacher_heatmaps, predict) run one frame
-in this process under 1 and then 2 threads and must write the same rows.
+in this process under 1 and then 2 threads and must write the same rows, and so must the pool
+report's forward pass of the teacher over every class.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pyarrow.compute as pc
 import pytest
@@ -22,10 +24,13 @@ from labelfactory.data.rows import frame_from_row
 from labelfactory.models import StudentConfig, TeacherConfig, build_model
 from labelfactory.models.checkpoint import save_artifact
 from labelfactory.runtime.runner import Runner
+from labelfactory.report.pool import rectify_all_classes, val_frames
 from labelfactory.runtime.stage import FrameContext
 from labelfactory.stages import all_stages
+from labelfactory.store.run import RunStore
 from labelfactory.store.shards import read_stage
 from tests.conftest import REPO
+from tests.learning.conftest import link_run
 
 LEARNED = ("teacher", "student")
 INFERENCE = ("refine", "teacher_heatmaps", "predict")
@@ -39,6 +44,7 @@ from pathlib import Path
 import torch
 from labelfactory.config import load_config
 from labelfactory.stages import all_stages
+from labelfactory.store.run import RunStore
 from tests.learning.conftest import fit_context
 cfg, run_dir, out = load_config(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3])
 print("threads", torch.get_num_threads())
@@ -108,28 +114,51 @@ def _frame_context(cfg, run_dir, name: str, artifacts: dict, **section) -> Frame
     return FrameContext(frame_id, frame, section, cfg, inputs, artifacts, stages[name].setup(section, cfg, artifacts))
 
 
-def test_inference_stages_write_the_same_rows_whatever_the_thread_count(chain_run, tmp_path):
-    """Default-size (untrained) models, every detection kept: their convolutions are large enough for
-    a second thread to change float sums (the tiny chain models' single-frame passes happen not to)."""
+@pytest.fixture
+def default_models(chain_run, tmp_path) -> dict[str, Path]:
+    """Default-size (untrained) teacher and student artifacts, every teacher detection kept, in a run
+    that shares the chain run's ingest and gbs (``<tmp>/run/<stage>/artifact``). Their convolutions
+    are large enough for a second thread to change float sums (the tiny chain models' single-frame
+    passes happen not to)."""
     cfg, run_dir = chain_run
     split = cfg.classes.split_obj()
+    link_run(run_dir, tmp_path / "run", ["ingest", "gbs"])
     artifacts = {}
     for name, mcfg in (("teacher", TeacherConfig(score_threshold=0.0)), ("student", StudentConfig())):
-        artifacts[name] = tmp_path / name
-        artifacts[name].mkdir()
+        artifacts[name] = RunStore(tmp_path / "run").artifact_dir(name)
+        artifacts[name].mkdir(parents=True)
         save_artifact(artifacts[name], build_model(mcfg.with_unseen(split.unseen, split.vocabulary), 0), {})
-    before, differ = torch.get_num_threads(), []
+    return artifacts
+
+
+def _under_1_and_2_threads(fn) -> list:
+    """``fn()``'s table (as pandas) under 1 and then 2 threads, checking the count is restored after each."""
+    before, out = torch.get_num_threads(), []
     try:
-        for name in INFERENCE:
-            ctx = _frame_context(cfg, run_dir, name, artifacts, **KEEP_ALL.get(name, {}))
-            rows = []
-            for threads in (1, 2):
-                torch.set_num_threads(threads)
-                rows.append(all_stages()[name].run_frame(ctx).to_pandas())
-                assert torch.get_num_threads() == threads  # restored after the stage's block
-            assert len(rows[0]), f"{name}: no rows to compare"
-            if not rows[0].equals(rows[1]):  # NaN == NaN here
-                differ.append(name)
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            out.append(fn().to_pandas())
+            assert torch.get_num_threads() == threads
     finally:
         torch.set_num_threads(before)
+    return out
+
+
+def test_inference_stages_write_the_same_rows_whatever_the_thread_count(chain_run, default_models):
+    cfg, run_dir = chain_run
+    differ = []
+    for name in INFERENCE:
+        ctx = _frame_context(cfg, run_dir, name, default_models, **KEEP_ALL.get(name, {}))
+        one, two = _under_1_and_2_threads(lambda: all_stages()[name].run_frame(ctx))
+        assert len(one), f"{name}: no rows to compare"
+        if not one.equals(two):  # NaN == NaN here
+            differ.append(name)
     assert not differ, f"rows differ under 1 and 2 threads: {differ}"
+
+
+def test_report_pool_rectifies_every_class_under_refines_thread_count(chain_run, default_models, tmp_path):
+    cfg, run_dir = chain_run
+    frames_tbl, gbs = read_stage(run_dir / "ingest"), read_stage(run_dir / "gbs")
+    frames = val_frames(frames_tbl, cfg.holdout)
+    one, two = _under_1_and_2_threads(lambda: rectify_all_classes(tmp_path / "run", frames_tbl, gbs, frames))
+    assert len(one) and one.equals(two)
