@@ -13,7 +13,9 @@ op and input shapes, ``record_shapes``) and samples/s over ``--steps`` profiled 
 warm-up step). ``--loader-workers W``: also the training loop itself (``train``, ``--steps`` steps
 per run) with the batches built in-process and by ``W`` DataLoader workers
 (:mod:`labelfactory.models.loader`), alternating, ``--repeats`` runs each: samples/s and their
-ratio, and whether both gave the same weights. The profiler slows the profiled steps (more so
+ratio, whether both gave the same weights, and the training process's own CPU seconds per sample
+(``time.process_time``; the loader's workers are other processes), whose ratio is the speed-up
+where the workers have cores of their own, whatever the load. The profiler slows the profiled steps (more so
 with ``record_shapes``): their samples/s is below the loop's.
 
 Times depend on the machine and its load: read the shares, and compare rates of one run only
@@ -106,20 +108,25 @@ def loader_ratio(items, cfg, batch: int, steps: int, workers: int, repeats: int)
     spec = InputSpec.for_teacher(cfg)
     loop = TrainConfig(steps=steps, warmup_steps=1, lr=1e-3)
     rates: dict[int, list[float]] = {0: [], workers: []}
+    cpu: dict[int, list[float]] = {0: [], workers: []}  # the training process's CPU seconds per sample
     weights: dict[int, list[torch.Tensor]] = {}
     for _ in range(repeats):
         for w in (0, workers):
             batches = FrameBatches(items, lambda it: make_sample(it[0], spec, it[1], it[2], local=it[3]), batch, seed=0)
             model = build_model(cfg, 0)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             train(model, batches, loop, loader_workers=w)
             rates[w].append(steps * batches.per_batch / (time.perf_counter() - t0))
+            cpu[w].append((time.process_time() - c0) / (steps * batches.per_batch))
             weights[w] = [v.clone() for v in model.state_dict().values()]
     same = all(torch.equal(a, b) for a, b in zip(weights[0], weights[workers]))
     r0, rw = statistics.median(rates[0]), statistics.median(rates[workers])
+    c0, cw = statistics.median(cpu[0]), statistics.median(cpu[workers])
     return (f"train(), {steps} steps x {repeats} alternating runs: in-process batches {r0:.2f} samples/s, "
             f"{workers} loader worker(s) {rw:.2f} samples/s: {rw / r0:.2f}x (medians; runs "
-            f"{', '.join(f'{a:.2f}/{b:.2f}' for a, b in zip(rates[0], rates[workers]))}); same weights: {same}")
+            f"{', '.join(f'{a:.2f}/{b:.2f}' for a, b in zip(rates[0], rates[workers]))}); same weights: {same}\n"
+            f"the training process's CPU per sample: {c0:.2f} s in-process, {cw:.2f} s with the loader: {c0 / cw:.2f}x "
+            f"(the speed-up where the loader has a core of its own)")
 
 
 def main() -> None:
