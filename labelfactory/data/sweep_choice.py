@@ -2,8 +2,9 @@
 
 ``dataset.sweeps = N`` decides what a frame *can* accumulate (the keyframe and N - 1 past sweeps,
 :mod:`labelfactory.data.sweeps`); a stage's ``sweeps`` decides how many of them it reads, through
-:meth:`labelfactory.data.frame.Frame.with_sweeps` (one selection for every stage). Unset, the key
-is left out of the stage's cache key, so adding it changed no cache key and no output.
+:meth:`labelfactory.data.frame.Frame.with_sweeps` (one selection for every stage). At its default
+(unset; ``gbs`` overrides it with 1, its measured best) the key is left out of the stage's cache
+key, so adding it changed no cache key.
 """
 
 from __future__ import annotations
