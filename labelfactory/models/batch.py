@@ -5,6 +5,8 @@
   (``u' + 0.5 = s (u + 0.5)``).
 * Points become ``(x, y, z, intensity)`` float32 with intensity in [0, 1], cropped to the model grid's
   x/y/z range, and subsampled to ``max_points`` with a generator seeded by the frame id (reproducible).
+  With ``InputSpec.time_lag`` a fifth column holds each point's time lag, seconds before the keyframe
+  (:meth:`Frame.points_and_lag`: 0 for the keyframe's points; past sweeps show a mover's smear).
 * Boxes are ``(N, 7)`` in the box convention with class names of the model's vocabulary
   (``InputSpec.vocabulary``, encoded in its order); bad values raise :class:`~labelfactory.errors.DataError`
   naming the frame.
@@ -41,7 +43,7 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 class InputSpec:
     """What a model reads from a frame. ``image_size`` (W, H) or None for no images; ``cameras``
     restricts to named cameras (None = all, in frame order); ``vocabulary``: the classes target
-    names are encoded into (the model's)."""
+    names are encoded into (the model's); ``time_lag``: points carry the time-lag column."""
 
     grid: BEVGrid
     image_size: tuple[int, int] | None = None
@@ -49,6 +51,7 @@ class InputSpec:
     max_points: int = 60_000
     cameras: tuple[str, ...] | None = None
     vocabulary: Vocabulary = NUSCENES
+    time_lag: bool = False
 
     @classmethod
     def for_teacher(cls, cfg: TeacherConfig, cameras: tuple[str, ...] | None = None) -> "InputSpec":
@@ -56,7 +59,7 @@ class InputSpec:
 
     @classmethod
     def for_student(cls, cfg: StudentConfig) -> "InputSpec":
-        return cls(cfg.grid, None, True, cfg.max_points, vocabulary=cfg.vocabulary)
+        return cls(cfg.grid, None, True, cfg.max_points, vocabulary=cfg.vocabulary, time_lag=cfg.time_lag)
 
 
 class LocalQueries(Boxes):
@@ -74,7 +77,7 @@ class LocalQueries(Boxes):
 @dataclass
 class FrameSample:
     """One frame's model inputs (numpy). Images (N, 3, H, W) float32 normalised, ``intrinsics`` (N, 3, 3)
-    of the resized images, ``lidar2cam`` (N, 4, 4); ``points`` (P, 4); target ``boxes`` (G, 7),
+    of the resized images, ``lidar2cam`` (N, 4, 4); ``points`` (P, 4), (P, 5) with the time lag; target ``boxes`` (G, 7),
     ``labels`` (G,), ``velocity`` (G, 2) m/s (NaN unknown)."""
 
     frame_id: str
@@ -98,7 +101,7 @@ class Batch:
     intrinsics: torch.Tensor | None  # (B, N, 3, 3)
     lidar2cam: torch.Tensor | None  # (B, N, 4, 4)
     camera_valid: torch.Tensor | None  # (B, N) bool
-    points: torch.Tensor | None  # (P, 4)
+    points: torch.Tensor | None  # (P, 4), (P, 5) with the time lag (s)
     point_batch: torch.Tensor | None  # (P,) int64
     boxes: list[np.ndarray]
     labels: list[np.ndarray]
@@ -230,15 +233,22 @@ def prepare_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return np.ascontiguousarray(chw.transpose(2, 0, 1))
 
 
-def prepare_points(points: np.ndarray, lidar_format: str, grid: BEVGrid, max_points: int, seed_key: str) -> np.ndarray:
+def prepare_points(points: np.ndarray, lidar_format: str, grid: BEVGrid, max_points: int, seed_key: str,
+                   lag: np.ndarray | None = None) -> np.ndarray:
     """Raw LiDAR points (P, >=4) -> (P', 4) float32 ``(x, y, z, intensity in [0, 1])`` inside the grid,
-    at most ``max_points`` (uniform subsample seeded by ``seed_key``)."""
+    at most ``max_points`` (uniform subsample seeded by ``seed_key``); with ``lag`` (P,) seconds,
+    (P', 5) with the lag of each kept point last."""
     pts = np.asarray(points, dtype=np.float32)
     if pts.ndim != 2 or pts.shape[1] < 4:
         raise DataError(f"points must be (P, >=4), got {pts.shape}", where=seed_key, fix="load points with Frame.points()")
+    if lag is not None and np.shape(lag) != (pts.shape[0],):
+        raise DataError(f"{np.shape(lag)} time lags for {pts.shape[0]} points", where=seed_key,
+                        fix="pass the lags of Frame.points_and_lag() with its points")
     scale = get_lidar_format(lidar_format, where=seed_key).intensity_scale
     out = pts[:, :4].copy()
     out[:, 3] = np.clip(out[:, 3] * scale, 0.0, 1.0)
+    if lag is not None:
+        out = np.c_[out, np.asarray(lag, dtype=np.float32)]
     x, y, z = out[:, 0], out[:, 1], out[:, 2]
     keep = (x >= grid.x_min) & (x < grid.x_max) & (y >= grid.y_min) & (y < grid.y_max) & (z >= grid.z_min) & (z < grid.z_max)
     out = out[keep]
@@ -261,13 +271,15 @@ def make_sample(
     local: LocalQueries | None = None,
     images: Sequence[np.ndarray] | None = None,
     points: np.ndarray | None = None,
+    lag: np.ndarray | None = None,
     teacher_proposals: HeatmapProposals | None = None,
 ) -> FrameSample:
     """Build one frame's inputs.
 
     ``boxes`` (G, 7) and ``class_names`` (G,) are the training targets (the label pool); ``velocity``
     (G, 2) m/s or NaN. ``images`` (RGB uint8 arrays in the order of the selected cameras) and ``points``
-    (raw (P, >=4) as :meth:`Frame.points` returns) override reading the files.
+    (raw (P, >=4) as :meth:`Frame.points` returns) override reading the files; with ``spec.time_lag``,
+    ``lag`` (P,) seconds goes with them (:meth:`Frame.points_and_lag` when read from the files).
     """
     where = f"frame {frame.frame_id}"
     b = check_boxes(np.zeros((0, 7)) if boxes is None else boxes, where)
@@ -295,8 +307,16 @@ def make_sample(
         sample.intrinsics = np.stack([scale_intrinsics(c.K, (c.width, c.height), spec.image_size) for c in cams])
         sample.lidar2cam = np.stack([c.lidar2cam for c in cams])
     if spec.load_points:
-        raw = frame.points() if points is None else points
-        sample.points = prepare_points(raw, frame.lidar_format, spec.grid, spec.max_points, frame.frame_id)
+        if not spec.time_lag:
+            raw, lag = (frame.points() if points is None else points), None
+        elif points is None:
+            raw, lag = frame.points_and_lag()
+        elif lag is None:
+            raise DataError("the model reads each point's time lag but points came without one", where=where,
+                            fix="pass lag= with points (Frame.points_and_lag())")
+        else:
+            raw = points
+        sample.points = prepare_points(raw, frame.lidar_format, spec.grid, spec.max_points, frame.frame_id, lag)
     return sample
 
 
@@ -326,7 +346,10 @@ def collate(samples: Sequence[FrameSample]) -> Batch:
             camera_valid[i, :k] = True
     points = point_batch = None
     if any(s.points is not None for s in samples):
-        pts = [np.zeros((0, 4), np.float32) if s.points is None else s.points for s in samples]
+        width = {s.points.shape[1] for s in samples if s.points is not None}
+        if len(width) > 1:
+            raise ValueError(f"samples of one batch have points of {sorted(width)} columns (with and without time lag)")
+        pts = [np.zeros((0, *width), np.float32) if s.points is None else s.points for s in samples]
         points = torch.from_numpy(np.concatenate(pts).astype(np.float32))
         point_batch = torch.cat([torch.full((p.shape[0],), i, dtype=torch.int64) for i, p in enumerate(pts)])
     proposals = None

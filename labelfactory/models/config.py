@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Literal, Self
 
-from pydantic import BaseModel, ConfigDict, PrivateAttr, ValidationInfo, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationInfo, field_validator, model_validator
 
 from labelfactory.classes import NUSCENES, Vocabulary
 from labelfactory.models.grid import BEVGrid
@@ -247,6 +247,10 @@ class StudentConfig(_DetectorModel):
     head_channels: int = 32
     #: also regress velocity (vx, vy, m/s), supervised where a label has one; else velocity is NaN.
     with_velocity: bool = False
+    #: the pillar features carry each point's time lag (seconds before the keyframe), the motion
+    #: that velocity is read from; set by the student stage when its frames accumulate past sweeps
+    #: (dataset.sweeps > 1). Left out of the dumped config (and its hashes) when false.
+    time_lag: bool = Field(default=False, exclude_if=lambda v: not v)
     #: CenterPoint min overlap that sets each box's heatmap Gaussian radius (smaller = wider Gaussian).
     gaussian_overlap: float = 0.1
     #: smallest heatmap Gaussian radius, cells.
@@ -281,6 +285,10 @@ class StudentConfig(_DetectorModel):
         if H % (2**self.backbone_levels) or W % (2**self.backbone_levels):
             raise ValueError(f"BEV grid {H}x{W} must be divisible by 2**backbone_levels")
         return self
+
+    def with_time_lag(self, time_lag: bool) -> "StudentConfig":
+        """This configuration with ``time_lag`` set (the student stage's, from its frames' sweeps)."""
+        return self.for_vocabulary(self.vocabulary, {**self.model_dump(), "time_lag": bool(time_lag)})
 
     @classmethod
     def large(cls, **overrides) -> "StudentConfig":

@@ -87,22 +87,24 @@ def points_to_cells(points: torch.Tensor, point_batch: torch.Tensor, grid: BEVGr
 class PillarEncoder(nn.Module):
     """PointPillars pillar feature net with dynamic (unpadded) pillars, scattered to the BEV grid.
 
-    Every point gets ``(x, y, z, intensity, x - x̄, y - ȳ, z - z̄, x - x_c, y - y_c)`` (offsets to its
-    pillar's point mean and to the pillar centre), a ``Linear -> LayerNorm -> ReLU`` layer, then a max over
-    the points of each pillar. Output (B, channels, H, W); empty pillars are 0.
+    Every point gets its first ``point_features`` columns (``x, y, z, intensity``, then the time lag
+    in seconds when 5) and ``(x - x̄, y - ȳ, z - z̄, x - x_c, y - y_c)`` (offsets to its pillar's point
+    mean and to the pillar centre), a ``Linear -> LayerNorm -> ReLU`` layer, then a max over the
+    points of each pillar. Output (B, channels, H, W); empty pillars are 0.
     """
 
-    def __init__(self, grid: BEVGrid, channels: int):
+    def __init__(self, grid: BEVGrid, channels: int, point_features: int = POINT_FEATURES):
         super().__init__()
         self.grid = grid
         self.channels = channels
-        self.linear = nn.Linear(POINT_FEATURES + 5, channels, bias=False)
+        self.point_features = point_features
+        self.linear = nn.Linear(point_features + 5, channels, bias=False)
         self.norm = nn.LayerNorm(channels)
 
     def forward(self, points: torch.Tensor, point_batch: torch.Tensor, batch_size: int) -> torch.Tensor:
         H, W = self.grid.shape
         cell, keep = points_to_cells(points, point_batch, self.grid)
-        pts, cell = points[keep, :POINT_FEATURES], cell[keep]
+        pts, cell = points[keep, :self.point_features], cell[keep]
         n_cells = batch_size * H * W
         count = pts.new_zeros(n_cells).index_add_(0, cell, torch.ones_like(pts[:, 0]))
         mean = pts.new_zeros(n_cells, 3).index_add_(0, cell, pts[:, :3]) / count.clamp(min=1)[:, None]

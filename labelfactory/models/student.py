@@ -1,6 +1,8 @@
 """LiDAR-only CenterPoint-style student.
 
-Dynamic PointPillars features scattered to the BEV grid, a BEV U-Net backbone and a CenterPoint head:
+Dynamic PointPillars features scattered to the BEV grid (with ``time_lag`` each point also carries
+its time lag, so that a mover's multi-sweep smear tells its velocity, as in CenterPoint), a BEV
+U-Net backbone and a CenterPoint head:
 per-class centre heatmaps (Gaussian targets, focal loss) and a dense regression of
 :data:`~labelfactory.models.box_coder.CENTER_CODE` (centre offset in cells, z, log size, sin/cos yaw),
 plus velocity when ``with_velocity`` (supervised only where the label has one). Trained on the label
@@ -19,7 +21,7 @@ from torch import nn
 from labelfactory.models.batch import Batch
 from labelfactory.models.box_coder import CENTER_CODE
 from labelfactory.models.config import StudentConfig
-from labelfactory.models.encoders import BEVUNet, PillarEncoder, conv_block
+from labelfactory.models.encoders import POINT_FEATURES, BEVUNet, PillarEncoder, conv_block
 from labelfactory.models.heatmap import PRIOR_BIAS, VELOCITY_CODE, build_center_targets, heatmap_focal_loss
 from labelfactory.models.hpd import extract_proposals, hpd_loss
 from labelfactory.models.losses import LossResult, masked_l1
@@ -42,7 +44,8 @@ class CenterPointStudent(nn.Module):
         self.grid = cfg.grid
         C, hc = cfg.num_classes, cfg.head_channels
         self.code_names = CENTER_CODE + (VELOCITY_CODE if cfg.with_velocity else ())
-        self.pillars = PillarEncoder(cfg.grid, cfg.pillar_channels)
+        self.point_features = POINT_FEATURES + int(cfg.time_lag)
+        self.pillars = PillarEncoder(cfg.grid, cfg.pillar_channels, self.point_features)
         self.backbone = BEVUNet(cfg.pillar_channels, cfg.backbone_channels, hc, cfg.backbone_levels, cfg.backbone_blocks)
         self.heatmap_head = nn.Sequential(conv_block(hc, hc), nn.Conv2d(hc, C, 1))
         nn.init.constant_(self.heatmap_head[-1].bias, PRIOR_BIAS)
@@ -54,6 +57,9 @@ class CenterPointStudent(nn.Module):
     def forward(self, batch: Batch) -> StudentOutput:
         if batch.points is None:
             raise ValueError("the student needs LiDAR points; build samples with InputSpec.for_student(cfg)")
+        if batch.points.shape[1] != self.point_features:
+            raise ValueError(f"the student reads {self.point_features} point columns (time_lag={self.cfg.time_lag}), the "
+                             f"batch has {batch.points.shape[1]}; build samples with InputSpec.for_student(cfg)")
         bev = self.pillars(batch.points, batch.point_batch, len(batch))
         x = self.backbone(bev)
         return StudentOutput(self.heatmap_head(x), self.box_head(x))

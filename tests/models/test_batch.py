@@ -92,6 +92,41 @@ def test_points_are_cropped_and_subsampled_reproducibly():
     np.testing.assert_allclose(kitti[:, 3].max(), a[:, 3].max(), atol=1e-2)
 
 
+def test_time_lag_column_follows_the_kept_points():
+    rng = np.random.default_rng(1)
+    raw = np.c_[rng.uniform(-20, 20, (3000, 2)), rng.uniform(-3, 1, 3000), rng.uniform(0, 255, 3000), np.zeros(3000)]
+    lag = np.arange(3000) * 1e-3  # a lag that names its row
+    grid = BEVGrid.tiny()
+    plain = prepare_points(raw, "nuscenes_bin", grid, 500, "f")
+    lagged = prepare_points(raw, "nuscenes_bin", grid, 500, "f", lag=lag)
+    assert lagged.shape == (500, 5) and np.array_equal(lagged[:, :4], plain)
+    rows = np.rint(lagged[:, 4] / 1e-3).astype(int)
+    np.testing.assert_allclose(raw[rows, :3], lagged[:, :3], atol=1e-5)  # each kept point kept its own lag
+    with pytest.raises(DataError, match="time lags"):
+        prepare_points(raw, "nuscenes_bin", grid, 500, "f", lag=lag[:10])
+
+
+def test_a_time_lag_student_reads_points_and_lag_from_the_sweep_files(tmp_path):
+    from labelfactory.data.sweeps import Sweep
+
+    key = np.array([[1.0, 2.0, -1.0, 255.0, 0], [5.0, 0, -1, 10, 0]], np.float32)
+    past = np.array([[3.0, 3.0, -1.0, 100.0, 0]], np.float32)
+    key.tofile(tmp_path / "key.bin")
+    past.tofile(tmp_path / "past.bin")
+    shift = np.eye(4)
+    shift[0, 3] = -1.0  # the sweep sensor sat 1 m behind the keyframe's
+    frame = Frame("f0", "s0", 1_000_000, str(tmp_path / "key.bin"), "nuscenes_bin", (), nsweeps=2,
+                  sweeps=(Sweep(str(tmp_path / "past.bin"), 900_000, shift),))
+    cfg = StudentConfig.tiny(time_lag=True)
+    s = make_sample(frame, InputSpec.for_student(cfg))
+    np.testing.assert_allclose(s.points[:, [0, 1, 4]], [[1.0, 2.0, 0.0], [5.0, 0.0, 0.0], [2.0, 3.0, 0.1]], atol=1e-6)
+    assert make_sample(frame, InputSpec.for_student(StudentConfig.tiny())).points.shape == (3, 4)
+    with pytest.raises(DataError, match="time lag"):
+        make_sample(frame, InputSpec.for_student(cfg), points=key)
+    with pytest.raises(ValueError, match="columns"):
+        collate([s, make_sample(frame, InputSpec.for_student(StudentConfig.tiny()))])
+
+
 def test_collate_pads_cameras_and_concatenates_points():
     spec = InputSpec.for_teacher(TEACHER.model_copy(update={"lidar": True}))
     rig = camera_rig(2)

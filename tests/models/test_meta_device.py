@@ -23,7 +23,7 @@ from labelfactory.models import (
 )
 from labelfactory.models.student_decode import detect
 from labelfactory.models.teacher_decode import out_of_fold, predict
-from tests.models.toy import toy_scene, toy_teacher_batch
+from tests.models.toy import toy_moving_scene, toy_scene, toy_teacher_batch
 
 META = torch.device("meta")
 
@@ -47,13 +47,19 @@ def shape_only_matchers(monkeypatch):
 
 
 def _student_batch(cfg, proposals: bool = False):
-    frame, boxes, names, _, points = toy_scene(0, frame_id="f0", n=4)
+    """A toy frame for ``cfg``; with ``time_lag``, moving boxes over sweeps with their velocities."""
+    velocity = lag = None
+    if cfg.time_lag:
+        frame, boxes, names, velocity, points, lag = toy_moving_scene(0, frame_id="f0", n=4, sweeps=3)
+    else:
+        frame, boxes, names, _, points = toy_scene(0, frame_id="f0", n=4)
     teacher = None
     if proposals:
         k = cfg.hpd.k
         probs = np.full((k, cfg.num_classes), 0.5)
         teacher = HeatmapProposals.from_numpy(np.zeros((k, 2)), probs, np.zeros(k, np.int64), np.full(k, 0.5))
-    return collate([make_sample(frame, InputSpec.for_student(cfg), boxes, names, points=points, teacher_proposals=teacher)])
+    return collate([make_sample(frame, InputSpec.for_student(cfg), boxes, names, velocity=velocity, points=points, lag=lag,
+                                teacher_proposals=teacher)])
 
 
 def _check_on_meta(model, loss, parts):
@@ -83,13 +89,19 @@ def test_teacher_forward_loss_backward_on_meta(meta_nonzero, shape_only_matchers
     _check_on_meta(model, loss, parts)
 
 
-@pytest.mark.parametrize("hpd", [False, True])
-def test_student_forward_loss_backward_on_meta(meta_nonzero, shape_only_matchers, hpd):
-    cfg = StudentConfig.tiny(hpd=StudentConfig.tiny().hpd.model_copy(update={"enabled": hpd}))
+@pytest.mark.parametrize("hpd,velocity", [(False, False), (True, False), (False, True)])
+def test_student_forward_loss_backward_on_meta(meta_nonzero, shape_only_matchers, hpd, velocity):
+    cfg = StudentConfig.tiny(hpd=StudentConfig.tiny().hpd.model_copy(update={"enabled": hpd}), with_velocity=velocity,
+                             time_lag=velocity)
     model = build_model(cfg, 0).to(META)
-    loss, parts = model.training_loss(_student_batch(cfg, proposals=hpd).to(META))
+    batch = _student_batch(cfg, proposals=hpd)
+    assert batch.points.shape[1] == (5 if velocity else 4)
+    assert not velocity or np.isfinite(np.concatenate(batch.velocity)).all()  # the velocity targets are supervised
+    loss, parts = model.training_loss(batch.to(META))
     assert ("hpd" in parts) == hpd and parts.get("hpd_matches", 1) > 0
     _check_on_meta(model, loss, parts)
+    if velocity:
+        assert model.box_head[-1].weight.grad.shape[0] == 10  # the velocity rows of the head are in the graph
 
 
 def test_decoding_copies_to_the_host_only_in_the_decode_modules(meta_nonzero):
@@ -98,9 +110,9 @@ def test_decoding_copies_to_the_host_only_in_the_decode_modules(meta_nonzero):
     batch = toy_teacher_batch(cfg)  # on the host: the decoders move it to the model's device
     assert _host_copy_site(lambda: predict(teacher, batch)) == "teacher_decode.py"
     assert _host_copy_site(lambda: out_of_fold(teacher, batch)) == "teacher_decode.py"
-    scfg = StudentConfig.tiny()
-    student = build_model(scfg, 0).to(META)
-    assert _host_copy_site(lambda: detect(student, _student_batch(scfg))) == "student_decode.py"
+    for scfg in (StudentConfig.tiny(), StudentConfig.tiny(with_velocity=True, time_lag=True)):
+        student = build_model(scfg, 0).to(META)
+        assert _host_copy_site(lambda: detect(student, _student_batch(scfg))) == "student_decode.py"
 
 
 def test_batch_to_moves_the_tensors_once_and_keeps_the_host_targets():

@@ -1,15 +1,18 @@
-"""CenterPoint-style student: shapes, targets, overfitting, decoding, velocity masking, HPD."""
+"""CenterPoint-style student: shapes, targets, overfitting, decoding, velocity masking and learning,
+the time-lag channel, HPD."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from labelfactory.classes import CLASS_INDEX
 from labelfactory.geometry.iou import bev_iou
-from labelfactory.models import HPDConfig, InputSpec, StudentConfig, build_model, collate, detect, make_sample
+from labelfactory.models import HPDConfig, InputSpec, StudentConfig, TrainConfig, build_model, collate, detect, make_sample, train
+from labelfactory.models.heatmap import build_center_targets
 from labelfactory.models.hpd import extract_proposals
-from tests.models.toy import overfit, toy_scene
+from tests.models.toy import overfit, toy_moving_scene, toy_scene
 
 CFG = StudentConfig.tiny()
 C = CFG.num_classes
@@ -54,6 +57,54 @@ def test_unknown_velocity_is_not_supervised():
     model.training_loss(known)[0].backward()
     assert model.box_head[-1].weight.grad[8:10].abs().sum() > 0
     assert np.isfinite(detect(model, known)[0].velocity).all()
+
+
+def moving_batch(cfg, seeds=(0, 1)):
+    """Toy frames of boxes moving at constant velocity, 5 sweeps 0.1 s apart, with their velocities."""
+    samples = []
+    for seed in seeds:
+        frame, boxes, names, velocity, points, lag = toy_moving_scene(seed, frame_id=f"m{seed}", sweeps=5, dt=0.1)
+        samples.append(make_sample(frame, InputSpec.for_student(cfg), boxes, names, velocity=velocity, points=points, lag=lag))
+    return collate(samples)
+
+
+def velocity_error(model, batch) -> float:
+    """Mean |predicted - true| velocity (m/s) read at every box's centre cell."""
+    with torch.no_grad():
+        code = model(batch).box_code
+    errors = []
+    for i, (boxes, labels, velocity) in enumerate(zip(batch.boxes, batch.labels, batch.velocity)):
+        t = build_center_targets(boxes, labels, model.grid, model.cfg.num_classes, velocity=velocity, with_velocity=True)
+        pred = code[i].reshape(code.shape[1], -1)[8:10, t.ind].T.numpy()
+        errors.append(np.linalg.norm(pred - velocity[t.keep], axis=1))
+    return float(np.mean(np.concatenate(errors)))
+
+
+def test_velocity_head_learns_constant_velocity_from_the_sweeps():
+    cfg = StudentConfig.tiny(with_velocity=True, time_lag=True, reg_weight=1.0, velocity_code_weight=1.0)
+    batch = moving_batch(cfg)
+    model = build_model(cfg, 0)
+    untrained = velocity_error(model, batch)
+    train(model, [batch], TrainConfig(steps=150, lr=1e-2, warmup_steps=5))
+    trained = velocity_error(model, batch)
+    assert untrained > 2.0  # speeds up to 6 m/s per axis: an untrained head is far off
+    assert trained < 0.6 * untrained, (untrained, trained)
+
+
+def test_time_lag_reaches_the_pillar_features():
+    cfg = StudentConfig.tiny(with_velocity=True, time_lag=True)
+    model = build_model(cfg, 0)
+    frame, _, _, _, points, lag = toy_moving_scene(0, frame_id="m0", sweeps=5, dt=0.1)
+    batch = collate([make_sample(frame, InputSpec.for_student(cfg), points=points, lag=lag)])
+    no_lag = collate([make_sample(frame, InputSpec.for_student(cfg), points=points, lag=np.zeros_like(lag))])
+    assert batch.points.shape[1] == 5 and torch.equal(batch.points[:, :4], no_lag.points[:, :4])
+    with torch.no_grad():
+        assert not torch.allclose(model(batch).box_code, model(no_lag).box_code)  # the lag changes what the pillars see
+    plain = build_model(StudentConfig.tiny(with_velocity=True), 0)
+    with pytest.raises(ValueError, match="point columns"):
+        plain(batch)
+    with pytest.raises(ValueError, match="point columns"):
+        model(collate([sample(0)]))
 
 
 def test_unseen_classification_weight():

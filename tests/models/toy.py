@@ -115,3 +115,21 @@ def toy_teacher_batch(cfg):
         local = make_local_queries(boxes + 0.2, names, targets, [None if n == "truck" else n for n in names])
         samples.append(make_sample(frame, InputSpec.for_teacher(cfg), boxes, names, local=local, images=images, points=points))
     return collate(samples)
+
+
+def toy_moving_scene(seed: int = 0, n: int = 4, frame_id: str = "toy-0", sweeps: int = 10, dt: float = 0.05,
+                     max_speed: float = 6.0):
+    """A multi-sweep toy frame of boxes moving at constant velocity: (frame, boxes, names, velocity
+    (n, 2) m/s, points (P, 5), lag (P,) s). Sweep ``k`` (lag ``k * dt`` seconds) sees every box where it
+    was then, ``centre - velocity * lag``, and ground of its own; the boxes are where they are at lag 0."""
+    rng = np.random.default_rng(seed)
+    boxes, names = toy_boxes(rng, n, extent=8.0)
+    velocity = rng.uniform(-max_speed, max_speed, (n, 2))
+    points, lag = [], []
+    for k in range(sweeps):
+        past = boxes.copy()
+        past[:, :2] -= velocity * k * dt
+        pts = toy_points(rng, past, per_box=60, ground=200)
+        points.append(pts)
+        lag.append(np.full(pts.shape[0], k * dt))
+    return toy_frame(frame_id), boxes, names, velocity, np.concatenate(points), np.concatenate(lag)
