@@ -5,8 +5,11 @@
   unseen-class GT is dropped before anything looks at it.
 * :func:`pseudo_labels`: the unseen-class boxes of a proposal source that stand in for the
   missing unseen-class GT.
+* :func:`training_targets`: seen GT + pseudo labels as one target set with their velocities
+  (GT velocity; a pseudo label's where its source gives one, e.g. the track stage's final pool).
 
-Boxes follow the convention of :mod:`labelfactory.geometry.boxes`.
+Boxes follow the convention of :mod:`labelfactory.geometry.boxes`; velocities are ``(vx, vy)`` m/s
+in the frame's lidar frame, NaN where unknown (a target without velocity is not supervised there).
 """
 
 from __future__ import annotations
@@ -51,3 +54,20 @@ def pseudo_labels(candidates: Boxes, split: Split, min_score: float, seen_boxes:
     if len(out) and len(seen_boxes):
         out = out[bev_iou(out.boxes, seen_boxes).max(axis=1) <= max_seen_overlap]
     return out
+
+
+def label_velocity(labels: Boxes) -> np.ndarray:
+    """``(N, 2)`` m/s of ``labels``: their ``velocity`` field (NaN rows where unknown), all NaN when
+    the source carries none (proposals: GBS)."""
+    if labels.has("velocity"):
+        return np.asarray(labels.velocity, dtype=np.float64).reshape(len(labels), 2)
+    return np.full((len(labels), 2), np.nan)
+
+
+def training_targets(gt: GTBoxes, pseudo: Boxes) -> tuple[np.ndarray, list[str], np.ndarray]:
+    """One frame's training targets: ``boxes`` (G + P, 7), class names (G + P,) and ``velocity``
+    (G + P, 2) m/s, seen ``gt`` first (its GT velocity), then the ``pseudo`` labels (field
+    ``classes``) with :func:`label_velocity`."""
+    return (np.concatenate([gt.boxes, pseudo.boxes]).reshape(-1, 7),
+            [*map(str, gt.classes), *map(str, pseudo.classes)],
+            np.concatenate([gt.velocity, label_velocity(pseudo)]).reshape(-1, 2))

@@ -1,7 +1,9 @@
 """predict: the trained student's detections on every frame (rows of ``schemas.LABELS``).
 
 ``source = "student"``, ``label_id = "student:<frame_id>:<k>"`` (best first), ``parents = []``;
-velocity when the student predicts it, else NaN. ``score_threshold`` overrides the model's
+``vx, vy`` (lidar frame, m/s) when the student regresses velocity (``student.model.with_velocity``),
+else NaN; eval and export take each box's attribute from that velocity
+(:func:`labelfactory.eval.export.default_attributes`). ``score_threshold`` overrides the model's
 decoding threshold (mAP wants a low one: the metric integrates over the score ranking).
 """
 
@@ -43,7 +45,7 @@ def run_frame(ctx: FrameContext[PredictConfig]) -> pa.Table:
                         velocity=det.velocity)
 
 
-STAGE = Stage(name="predict", version="2", kind="map", config_type=PredictConfig, inputs=("ingest", "student"),
+STAGE = Stage(name="predict", version="3", kind="map", config_type=PredictConfig, inputs=("ingest", "student"),
               schema=LABELS, run_frame=run_frame, setup=setup,
               resources_for=lambda cfg: gpu_resources(cfg.device),  # a GPU worker unless device = "cpu"
               description="student inference on every frame")

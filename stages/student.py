@@ -4,7 +4,8 @@
 
 * ``"seen_gt"``: seen-class GT only (the closed-set baseline; unseen classes stay background);
 * ``"gbs"``: seen GT + unseen-class GBS proposals scoring ``>= pseudo_min_score``;
-* ``"pool"``: seen GT + the unseen-class pseudo labels of the fused pool (``fuse``) scoring
+* ``"pool"``: seen GT + the unseen-class pseudo labels of the final pool (``track``: the fused
+  pool refined over scenes, or passed through unchanged with ``track.enabled = false``) scoring
   ``>= pseudo_min_score``.
 
 Seen GT always comes from the frames (seen classes with ``>= min_gt_points`` LiDAR points), so
@@ -12,8 +13,14 @@ the variants differ only in their unseen-class labels. Pseudo labels overlapping
 ``> max_seen_overlap``) are dropped; 1.0 keeps them all (the ablation's row (b) does, so that the
 GBS row gets no step of the fusion, whose seen-GT overlap removal this is; for ``"pool"`` fuse
 has applied it already). With ``model.hpd.enabled`` the teacher's heatmap proposals
-(``teacher_heatmaps``) are distilled into the student's heatmap (HPD). ``model.unseen_classes``
-is set from ``classes``. Artifact: ``model.pt`` + ``model.json``.
+(``teacher_heatmaps``) are distilled into the student's heatmap (HPD).
+
+Velocity targets (``model.with_velocity``, :func:`labelfactory.label_policy.training_targets`):
+seen GT carries its GT velocity, a pseudo label of the pool the velocity its track gave it (NaN,
+unsupervised, where it has none; GBS proposals have none). ``model.unseen_classes`` is set from
+``classes``; ``model.time_lag`` from the frames: on when they accumulate past sweeps
+(``dataset.sweeps > 1``), so that the pillars see each point's time lag. Artifact: ``model.pt`` +
+``model.json`` (with the counts of targets and of those with a velocity).
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ from labelfactory.config import canonical_hash
 from labelfactory.data.frame import Frame
 from labelfactory.errors import StageError
 from labelfactory.boxes import Boxes
-from labelfactory.label_policy import is_train_frame, pseudo_labels, seen_gt, tables_by_frame
+from labelfactory.label_policy import is_train_frame, pseudo_labels, seen_gt, tables_by_frame, training_targets
 from labelfactory.models import HeatmapProposals, InputSpec, StudentConfig, TrainConfig, make_sample
 from labelfactory.models.checkpoint import save_artifact
 from labelfactory.models.device import TorchSection, gpu_resources
@@ -54,7 +61,7 @@ class StudentStageConfig(TorchSection):
     model: StudentConfig = StudentConfig()
     #: the training loop.
     train: StudentTrainConfig = StudentTrainConfig()
-    #: the unseen-class training labels: "seen_gt" (none), "gbs" (GBS proposals) or "pool" (the fused pool).
+    #: the unseen-class training labels: "seen_gt" (none), "gbs" (GBS proposals) or "pool" (the final pool: track).
     labels: Literal["seen_gt", "gbs", "pool"] = "pool"
     #: unseen-class pseudo labels scoring below this are not trained on.
     pseudo_min_score: float = Field(default=0.2, ge=0.0, le=1.0)
@@ -75,7 +82,7 @@ class StudentItem:
     frame: Frame
     boxes: np.ndarray
     classes: list[str]
-    velocity: np.ndarray
+    velocity: np.ndarray  # (G, 2) m/s, lidar frame; NaN: no velocity target
     teacher: HeatmapProposals | None
 
 
@@ -83,7 +90,7 @@ def training_items(ctx: FitContext[StudentStageConfig], cfg: StudentStageConfig,
     split = ctx.split
     frames = [f for f in ctx.frames() if is_train_frame(f, ctx.run_config.holdout)]
     ids = {f.frame_id for f in frames}
-    source = {"gbs": "gbs", "pool": "fuse"}.get(cfg.labels)
+    source = {"gbs": "gbs", "pool": "track"}.get(cfg.labels)
     candidates = tables_by_frame(ctx.read(source), ids) if source else {}
     heatmaps = tables_by_frame(ctx.read("teacher_heatmaps"), ids) if hpd else {}
     items = []
@@ -96,8 +103,7 @@ def training_items(ctx: FitContext[StudentStageConfig], cfg: StudentStageConfig,
             pseudo = pseudo_labels(read_boxes(candidates[frame.frame_id], source="gbs"), split,
                                    cfg.pseudo_min_score, gt.boxes, cfg.max_seen_overlap)
         items.append(StudentItem(
-            frame, np.concatenate([gt.boxes, pseudo.boxes]), [*map(str, gt.classes), *map(str, pseudo.classes)],
-            np.concatenate([gt.velocity, np.full((len(pseudo), 2), np.nan)]),
+            frame, *training_targets(gt, pseudo),
             HeatmapProposals.from_table(heatmaps[frame.frame_id], f"teacher_heatmaps of frame {frame.frame_id}",
                                         split.vocabulary.classes) if hpd else None,
         ))
@@ -111,9 +117,9 @@ def training_items(ctx: FitContext[StudentStageConfig], cfg: StudentStageConfig,
 def fit(ctx: FitContext[StudentStageConfig]) -> None:
     cfg = ctx.section
     split = ctx.split
-    mcfg = cfg.model.with_unseen(split.unseen, split.vocabulary)
+    items = training_items(ctx, cfg, cfg.model.hpd.enabled)
+    mcfg = cfg.model.with_unseen(split.unseen, split.vocabulary).with_time_lag(any(it.frame.nsweeps > 1 for it in items))
     spec = InputSpec.for_student(mcfg)
-    items = training_items(ctx, cfg, mcfg.hpd.enabled)
     model, schedule, log = fit_items(
         mcfg, items,
         lambda it: make_sample(it.frame, spec, it.boxes, it.classes, velocity=it.velocity, teacher_proposals=it.teacher),
@@ -125,16 +131,20 @@ def fit(ctx: FitContext[StudentStageConfig]) -> None:
         "stage_config_hash": canonical_hash(cfg.model_dump(mode="json")), "train_frames": len(items),
         "targets": int(sum(len(it.classes) for it in items)),
         "unseen_targets": int(sum(sum(c in unseen for c in it.classes) for it in items)),
+        "velocity_targets": int(sum(np.isfinite(it.velocity).all(axis=1).sum() for it in items)),
+        "unseen_velocity_targets": int(sum(sum(c in unseen and np.isfinite(v).all() for c, v in zip(it.classes, it.velocity))
+                                           for it in items)),
+        "time_lag": mcfg.time_lag,
         "steps": schedule.steps, "history": history_summary(log.read(), cfg.train.log_every),
     })
 
 
 STAGE = Stage(
     name="student",
-    version="2",
+    version="3",
     kind="fit",
     config_type=StudentStageConfig,
-    inputs=("ingest", "gbs", "fuse", "teacher_heatmaps"),
+    inputs=("ingest", "gbs", "track", "teacher_heatmaps"),
     fit=fit,
     uses=("classes", "holdout"),
     resources_for=lambda cfg: gpu_resources(cfg.device),  # a GPU worker unless device = "cpu"

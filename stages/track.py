@@ -8,8 +8,8 @@ static objects, smoothed centres, velocity) and completed in gap frames with LiD
 one frame (KITTI object frames: no sequences) passes through unchanged; the first such scene of a
 process logs one line saying so.
 
-It reads ``fuse`` and is read by no stage: the student still trains on the fused pool, and
-``report pool`` compares the two (column ``fused`` vs ``pool``).
+It reads ``fuse``; the student trains on its rows (``student.labels = "pool"``: the pseudo labels
+with their track velocities), and ``report pool`` compares the two (column ``fused`` vs ``pool``).
 """
 
 from __future__ import annotations

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 import pytest
 
@@ -45,11 +46,41 @@ def test_label_variants_differ_only_in_unseen_targets(chain_run, tmp_path):
     want = [r for r in props if r["frame_id"] in train_frames and r["class_name"] in split.unseen and r["score"] >= thr]
     got = _unseen(gbs, split)
     assert len(got) <= len(want) and len(got) > 0
-    # pool: drawn from fuse's pseudo labels only.
-    fuse = read_stage(run_dir / "fuse")
-    fuse = fuse.filter(pc.not_equal(fuse["source"], "gt")).to_pylist()
-    pool_keys = {(r["frame_id"], r["class_name"], round(r["x"], 3)) for r in fuse}
+    # pool: drawn from the final pool's (track's) pseudo labels only.
+    track = read_stage(run_dir / "track")
+    track = track.filter(pc.not_equal(track["source"], "gt")).to_pylist()
+    pool_keys = {(r["frame_id"], r["class_name"], round(r["x"], 3)) for r in track}
     assert {(f, c, b[0]) for f, c, b in _unseen(pool, split)} <= pool_keys
+
+
+def test_pool_targets_carry_the_track_velocities(chain_run, tmp_path):
+    """The pseudo labels' velocities (the track stage's) reach the training targets; seen GT keeps its own."""
+    cfg, run_dir = chain_run
+    split = cfg.classes.split_obj()
+    _, ctx, cfg = _items(cfg, run_dir, tmp_path, "pool")
+    read = ctx.read
+
+    def with_velocities(name):  # every pseudo label of the pool gets a known velocity: vx = x / 10, vy = -1
+        for frame, tbl in read(name):
+            if name == "track":
+                pseudo = pc.not_equal(tbl["source"], "gt").to_numpy(zero_copy_only=False)
+                x = tbl["x"].to_numpy()
+                tbl = tbl.set_column(tbl.schema.get_field_index("vx"), tbl.schema.field("vx"),
+                                     pa.array(np.where(pseudo, x / 10, np.nan), pa.float32()))
+                tbl = tbl.set_column(tbl.schema.get_field_index("vy"), tbl.schema.field("vy"),
+                                     pa.array(np.where(pseudo, -1.0, np.nan), pa.float32()))
+            yield frame, tbl
+
+    ctx.read = with_velocities
+    items = student_stage.training_items(ctx, cfg.student, False)
+    unseen = [(b, v) for it in items for c, b, v in zip(it.classes, it.boxes, it.velocity) if c in split.unseen]
+    assert unseen, "the tiny chain gives no unseen pseudo label to train on"
+    for box, v in unseen:
+        np.testing.assert_allclose(v, [box[0] / 10, -1.0], rtol=1e-5, atol=1e-5)
+    for it in items:
+        seen = [i for i, c in enumerate(it.classes) if c in split.seen]
+        gt = it.frame.gt.select(split.seen_mask(it.frame.gt.classes) & (it.frame.gt.num_points >= cfg.student.min_gt_points))
+        np.testing.assert_array_equal(it.velocity[seen], gt.velocity)
 
 
 def test_hpd_reads_the_teachers_heatmap_proposals(chain_run, tmp_path):
@@ -87,3 +118,24 @@ def test_predict_rows(chain_run):
     scores = pred["score"].to_numpy()
     assert np.all((scores >= cfg.predict.score_threshold - 1e-6) & (scores <= 1))
     assert len(set(pred["label_id"].to_pylist())) == pred.num_rows
+
+
+@pytest.mark.parametrize("with_velocity", [False, True])
+def test_predict_rows_carry_the_students_velocity(chain_run, tmp_path, with_velocity):
+    import labelfactory.stages.predict as predict_stage
+    from labelfactory.runtime.stage import FrameContext
+
+    cfg, run_dir = chain_run
+    cfg = cfg.model_copy(deep=True)
+    cfg.student.model = cfg.student.model.model_copy(update={"with_velocity": with_velocity})
+    ctx = fit_context(cfg, run_dir, "student", tmp_path / "out", tmp_path / "work")
+    student_stage.fit(ctx)
+    info = json.loads((ctx.out_dir / "model.json").read_text())
+    assert info["velocity_targets"] > 0 and info["time_lag"] is False  # seen GT velocities; one-sweep frames
+    artifacts = {"student": ctx.out_dir}
+    state = predict_stage.setup(cfg.predict, cfg, artifacts)
+    frame = next(ctx.frames())
+    rows = predict_stage.run_frame(FrameContext(frame.frame_id, frame, cfg.predict, cfg, {}, artifacts, state))
+    velocity = np.stack([rows["vx"].to_numpy(zero_copy_only=False), rows["vy"].to_numpy(zero_copy_only=False)], axis=1)
+    assert rows.num_rows > 0
+    assert np.isfinite(velocity).all() if with_velocity else np.isnan(velocity).all()
