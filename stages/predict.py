@@ -3,7 +3,8 @@
 ``source = "student"``, ``label_id = "student:<frame_id>:<k>"`` (best first), ``parents = []``;
 ``vx, vy`` (lidar frame, m/s) when the student regresses velocity (``student.model.with_velocity``),
 else NaN; eval and export take each box's attribute from that velocity
-(:func:`labelfactory.eval.export.default_attributes`). ``score_threshold`` overrides the model's
+(:func:`labelfactory.eval.export.default_attributes`). Frames are read with the LiDAR sweeps the
+student trained on (``student.sweeps``). ``score_threshold`` overrides the model's
 decoding threshold (mAP wants a low one: the metric integrates over the score ranking).
 """
 
@@ -31,14 +32,15 @@ class PredictConfig(TorchSection):
 
 def setup(cfg: PredictConfig, config, artifacts):
     student = load_artifact(artifacts, "student", "student", config.classes.vocabulary_obj()).to(cfg.torch_device("predict"))
-    return student, InputSpec.for_student(student.cfg)
+    return student, InputSpec.for_student(student.cfg), config.student.sweeps
 
 
 @section_threads
 def run_frame(ctx: FrameContext[PredictConfig]) -> pa.Table:
-    student, spec = ctx.state
+    student, spec, sweeps = ctx.state
     with autocast(model_device(student), ctx.section.precision):
-        det = detect(student, collate([make_sample(ctx.frame, spec)]), score_threshold=ctx.section.score_threshold)[0]
+        sample = make_sample(ctx.frame.with_sweeps(sweeps), spec)
+        det = detect(student, collate([sample]), score_threshold=ctx.section.score_threshold)[0]
     names = [student.cfg.vocabulary.classes[i] for i in det.labels.tolist()]
     return labels_table(ctx.frame_id, det.boxes, names, det.scores, "student",
                         [f"student:{ctx.frame_id}:{k}" for k in range(len(det))], [[] for _ in range(len(det))],

@@ -19,7 +19,8 @@ Velocity targets (``model.with_velocity``, :func:`labelfactory.label_policy.trai
 seen GT carries its GT velocity, a pseudo label of the pool the velocity its track gave it (NaN,
 unsupervised, where it has none; GBS proposals have none). ``model.unseen_classes`` is set from
 ``classes``; ``model.time_lag`` from the frames: on when they accumulate past sweeps
-(``dataset.sweeps > 1``), so that the pillars see each point's time lag. Artifact: ``model.pt`` +
+(``dataset.sweeps > 1``; ``sweeps`` reads only the newest of them, 1 the keyframe alone), so that
+the pillars see each point's time lag; predict reads the frames with the same ``student.sweeps``. Artifact: ``model.pt`` +
 ``model.json`` (with the counts of targets and of those with a velocity).
 """
 
@@ -33,6 +34,7 @@ from pydantic import Field
 
 from labelfactory.config import canonical_hash
 from labelfactory.data.frame import Frame
+from labelfactory.data.sweep_choice import SweepChoice
 from labelfactory.errors import StageError
 from labelfactory.boxes import Boxes
 from labelfactory.label_policy import is_train_frame, pseudo_labels, seen_gt, tables_by_frame, training_targets
@@ -54,7 +56,7 @@ class StudentTrainConfig(TrainConfig):
     checkpoint_every: int = 100
 
 
-class StudentStageConfig(TorchSection):
+class StudentStageConfig(TorchSection, SweepChoice):
     """The student's training (on ``device``, :mod:`labelfactory.models.device`)."""
 
     #: the student network.
@@ -88,7 +90,7 @@ class StudentItem:
 
 def training_items(ctx: FitContext[StudentStageConfig], cfg: StudentStageConfig, hpd: bool) -> list[StudentItem]:
     split = ctx.split
-    frames = [f for f in ctx.frames() if is_train_frame(f, ctx.run_config.holdout)]
+    frames = [f.with_sweeps(cfg.sweeps) for f in ctx.frames() if is_train_frame(f, ctx.run_config.holdout)]
     ids = {f.frame_id for f in frames}
     source = {"gbs": "gbs", "pool": "track"}.get(cfg.labels)
     candidates = tables_by_frame(ctx.read(source), ids) if source else {}
