@@ -75,7 +75,7 @@ pool: $(STAMP)  ## [~15 min] label-pool measurement: GBS vs local vs global vs f
 
 ablation: CONFIG = configs/novel4.toml
 ablation: RUN = runs/novel4
-ablation: $(STAMP)  ## [~12 min after pool] the open-world ablation (a)-(d) on synthetic novel4
+ablation: $(STAMP)  ## [~15 min after pool] the open-world ablation (a)-(e) on synthetic novel4
 	$(call LFRUN,experiment ablation)
 
 lifting: $(STAMP)  ## [minutes] fnp vs default vs discovery on 200 synthetic novel4 frames

@@ -1,9 +1,12 @@
 """``labelfactory experiment ablation``: which labels make the student see unseen classes?
 
-The same student (config ``student`` section, ``train`` and ``model``) is trained in four
+The same student (config ``student`` section, ``train`` and ``model``) is trained in five
 variants that differ only in their unseen-class supervision:
 
-(a) seen GT only, (b) seen GT + GBS pseudo labels, (c) seen GT + the fused pool, (d) (c) + HPD.
+(a) seen GT only, (b) seen GT + GBS pseudo labels, (c) seen GT + the fused pool (``track``
+passing its rows through), (d) (c) + HPD, (e) (d) on the tracked pool (the run's final pool:
+``track`` sizes, headings, velocities and gap boxes). Variants (c) and (d) recompute ``track``
+in their own directory with ``track.enabled = false`` (seconds: it passes rows through).
 
 Layout: the base run (``run.dir``) computes every stage the student needs once (ingest, detect2d,
 gbs, match, teacher, refine, teacher_heatmaps, fuse). Each variant is its own run directory ``<run.dir>/ablation/<variant>/`` whose
@@ -51,8 +54,9 @@ class Variant:
 VARIANTS: tuple[Variant, ...] = (
     Variant("a_seen_gt", "(a) seen GT", ('student.labels="seen_gt"', "student.model.hpd.enabled=false")),
     Variant("b_gbs", "(b) + GBS", ('student.labels="gbs"', "student.max_seen_overlap=1.0", "student.model.hpd.enabled=false")),
-    Variant("c_pool", "(c) + fused pool", ('student.labels="pool"', "student.model.hpd.enabled=false")),
-    Variant("d_pool_hpd", "(d) + pool + HPD", ('student.labels="pool"', "student.model.hpd.enabled=true")),
+    Variant("c_pool", "(c) + fused pool", ('student.labels="pool"', "student.model.hpd.enabled=false", "track.enabled=false")),
+    Variant("d_pool_hpd", "(d) + pool + HPD", ('student.labels="pool"', "student.model.hpd.enabled=true", "track.enabled=false")),
+    Variant("e_track", "(e) + pool + HPD + track", ('student.labels="pool"', "student.model.hpd.enabled=true")),
 )
 #: Extra rows, run on request: (b') GBS boxes minus those on seen GT (fuse's overlap filter alone).
 EXTRA_VARIANTS: tuple[Variant, ...] = (

@@ -59,7 +59,7 @@ def test_ablation_over_two_seeds_gives_every_variant_a_spread(make_config, tmp_p
     result = run_seeds(cfg, "ablation", [3, 4])  # neither is the run's own seed (0): two nested runs
     assert sorted(result.runs.values()) == [tmp_path / "run" / "seeds" / f"seed-{s}" for s in (3, 4)]
     rows = result.summary["rows"]
-    assert list(rows) == ["(a) seen GT", "(b) + GBS", "(c) + fused pool", "(d) + pool + HPD"]
+    assert list(rows) == ["(a) seen GT", "(b) + GBS", "(c) + fused pool", "(d) + pool + HPD", "(e) + pool + HPD + track"]
     for seed, run in result.runs.items():  # each seed's variants trained with that seed
         own = json.loads((RunStore(run).reports_dir("ablation") / "ablation.json").read_text())
         assert [v["mAP"] for v in own["variants"]] == [rows[label]["mAP"]["values"][str(seed)] for label in rows]
