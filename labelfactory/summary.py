@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 
+import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
@@ -65,14 +66,17 @@ def interrupted(runner, signal_name: str, config_path=None) -> list[str]:
 
 def dropped(store: RunStore, stage: str) -> dict[str, dict[str, int]]:
     """``{reason: {class: n}}`` the stage dropped, summed over the ``labelfactory.dropped``
-    metadata of its shards (empty when it counted nothing or has no shards)."""
+    metadata of its shards (empty when it counted nothing or has no shards). A missing or damaged
+    shard adds nothing: ``status`` shows it stale and the next run recomputes it with its counts."""
     total: dict[str, dict[str, int]] = {}
     for shard in store.records(stage):
         path = store.shard_path(stage, shard)
-        if not path.is_file():
+        try:
+            raw = (pq.read_schema(path).metadata or {}).get(DROPPED_META.encode())
+            counts = json.loads(raw) if raw else {}
+        except (OSError, pa.ArrowException, ValueError):
             continue
-        raw = (pq.read_schema(path).metadata or {}).get(DROPPED_META.encode())
-        for reason, per_class in (json.loads(raw) if raw else {}).items():
+        for reason, per_class in counts.items():
             into = total.setdefault(reason, {})
             for cls, n in per_class.items():
                 into[cls] = into.get(cls, 0) + int(n)
