@@ -367,8 +367,8 @@ def require_fresh(config, stages: Iterable[str], allow_stale: bool = False) -> l
         return stale
     causes = {s.stage for s in stale}
     until = [n for n in dag.order if n in stages and causes & set(dag.upstream(n))][-1]
-    reading = [n for n in dag.order if n in stages]
-    what = f"stage {reading[0]} is" if len(reading) == 1 else f"stages {', '.join(reading)} are"
+    affected = [n for n in dag.order if n in stages and (n in causes or causes & set(dag.upstream(n)))]
+    what = f"stage {affected[0]} is" if len(affected) == 1 else f"stages {', '.join(affected)} are"
     raise StageError(f"{what} not fresh for this config: {'; '.join(s.describe() for s in stale)}",
                      where=store.stage_dir(stale[0].stage),
                      fix=f"bring it up to date: labelfactory run -c <config> --until {until} (or pass --allow-stale "

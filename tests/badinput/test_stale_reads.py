@@ -80,7 +80,7 @@ def test_the_pool_reports_refuse_a_stale_teacher(fused_run, tmp_path):
     stale = ("--set", "teacher.train.steps=3")
     pool = invoke("report", "pool", *fused_run.args, *stale, "--out", str(tmp_path / "pool"))
     assert pool.exit_code == 1, pool.output
-    assert "stages gbs, refine, fuse are not fresh" in pool.output and "the teacher artifact made with config" in pool.output
+    assert "stages refine, fuse are not fresh" in pool.output and "gbs" not in pool.output.split("not fresh")[0] and "the teacher artifact made with config" in pool.output
     assert f"{FIX} fuse" in pool.output
     fresh = invoke("report", "pool", *fused_run.args, "--out", str(tmp_path / "pool"))
     assert fresh.exit_code == 0 and "warning:" not in fresh.output, fresh.output
