@@ -26,6 +26,7 @@ the pillars see each point's time lag; predict reads the frames with the same ``
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Literal
 
@@ -40,7 +41,7 @@ from labelfactory.boxes import Boxes
 from labelfactory.label_policy import is_train_frame, pseudo_labels, seen_gt, tables_by_frame, training_targets
 from labelfactory.models import HeatmapProposals, InputSpec, StudentConfig, TrainConfig, make_sample
 from labelfactory.models.checkpoint import save_artifact
-from labelfactory.models.device import TorchSection, gpu_resources
+from labelfactory.models.device import FitSection, gpu_resources
 from labelfactory.models.history import history_summary
 from labelfactory.models.threads import section_threads
 from labelfactory.models.train import fit_items
@@ -56,8 +57,9 @@ class StudentTrainConfig(TrainConfig):
     checkpoint_every: int = 100
 
 
-class StudentStageConfig(TorchSection, SweepChoice):
-    """The student's training (on ``device``, :mod:`labelfactory.models.device`)."""
+class StudentStageConfig(FitSection, SweepChoice):
+    """The student's training (on ``device``, :mod:`labelfactory.models.device`, over ``ranks``
+    processes, :mod:`labelfactory.models.distributed`)."""
 
     #: the student network.
     model: StudentConfig = StudentConfig()
@@ -115,6 +117,11 @@ def training_items(ctx: FitContext[StudentStageConfig], cfg: StudentStageConfig,
     return items
 
 
+def training_sample(item: StudentItem, spec: InputSpec):
+    """The training sample of ``item`` (a module-level function: the ranks of ``ranks > 1`` unpickle it)."""
+    return make_sample(item.frame, spec, item.boxes, item.classes, velocity=item.velocity, teacher_proposals=item.teacher)
+
+
 @section_threads  # training and model.json under student.threads
 def fit(ctx: FitContext[StudentStageConfig]) -> None:
     cfg = ctx.section
@@ -123,10 +130,9 @@ def fit(ctx: FitContext[StudentStageConfig]) -> None:
     mcfg = cfg.model.with_unseen(split.unseen, split.vocabulary).with_time_lag(any(it.frame.nsweeps > 1 for it in items))
     spec = InputSpec.for_student(mcfg)
     model, schedule, log = fit_items(
-        mcfg, items,
-        lambda it: make_sample(it.frame, spec, it.boxes, it.classes, velocity=it.velocity, teacher_proposals=it.teacher),
+        mcfg, items, functools.partial(training_sample, spec=spec),
         frames_per_batch=cfg.frames_per_batch, train_cfg=cfg.train, epochs=cfg.epochs, seed=cfg.seed, work_dir=ctx.work_dir,
-        device=cfg.torch_device("student"), precision=cfg.precision)
+        device=cfg.torch_device("student"), precision=cfg.precision, ranks=cfg.fit_ranks("student"))
     unseen = set(split.unseen)
     save_artifact(ctx.out_dir, model, {
         "labels": cfg.labels, "hpd": mcfg.hpd.enabled, "seen_classes": list(split.seen), "unseen_classes": list(split.unseen),
@@ -136,7 +142,7 @@ def fit(ctx: FitContext[StudentStageConfig]) -> None:
         "velocity_targets": int(sum(np.isfinite(it.velocity).all(axis=1).sum() for it in items)),
         "unseen_velocity_targets": int(sum(sum(c in unseen and np.isfinite(v).all() for c, v in zip(it.classes, it.velocity))
                                            for it in items)),
-        "time_lag": mcfg.time_lag,
+        "time_lag": mcfg.time_lag, **cfg.ranks_info(),
         "steps": schedule.steps, "history": history_summary(log.read(), cfg.train.log_every),
     })
 

@@ -23,6 +23,7 @@ exactly. Artifact: ``model.pt`` + ``model.json`` (classes, config hashes, frame 
 
 from __future__ import annotations
 
+import functools
 import logging
 import sys
 import zlib
@@ -45,7 +46,7 @@ from labelfactory.models import (
     InputSpec, LocalQueries, TeacherConfig, TrainConfig, collate, make_local_queries, make_sample,
 )
 from labelfactory.models.checkpoint import save_artifact
-from labelfactory.models.device import TorchSection, gpu_resources
+from labelfactory.models.device import FitSection, gpu_resources
 from labelfactory.models.history import history_summary
 from labelfactory.models.teacher_decode import out_of_fold
 from labelfactory.models.threads import section_threads
@@ -89,14 +90,15 @@ class LocalJitter(Section):
     flip: float = Field(default=0.25, ge=0.0, le=1.0)
 
 
-class TeacherStageConfig(TorchSection, SweepChoice):
+class TeacherStageConfig(FitSection, SweepChoice):
     """``model``/``train``: the network and the loop (``epochs`` passes over the training frames, at
     most ``train.steps`` steps; 0 = exactly ``train.steps``). ``pseudo_min_score``: unseen GBS
     proposals at or above it join the global targets (0.2: on a separate development dataset,
     synthetic seed 5, unseen proposals under 0.2 were 1-19 % correct at 2 m, above it 52-73 %).
     ``max_seen_overlap``: pseudo labels with a larger BEV IoU with seen GT are dropped.
     ``min_gt_points``: seen GT needs this many LiDAR points to be a global target. Training and the
-    probes' calibration run on ``device`` (:mod:`labelfactory.models.device`)."""
+    probes' calibration run on ``device`` (:mod:`labelfactory.models.device`), the training over
+    ``ranks`` processes (:mod:`labelfactory.models.distributed`)."""
 
     #: the teacher network.
     model: TeacherConfig = TeacherConfig()
@@ -193,6 +195,11 @@ def training_items(ctx: FitContext[TeacherStageConfig], cfg: TeacherStageConfig)
     return items
 
 
+def training_sample(item: TeacherItem, sweeps: int | None, spec: InputSpec):
+    """The training sample of ``item`` (a module-level function: the ranks of ``ranks > 1`` unpickle it)."""
+    return make_sample(item.frame.with_sweeps(sweeps), spec, item.boxes, item.classes, local=item.local)
+
+
 @section_threads  # training, calibration and model.json under teacher.threads
 def fit(ctx: FitContext[TeacherStageConfig]) -> None:
     cfg = ctx.section
@@ -201,9 +208,10 @@ def fit(ctx: FitContext[TeacherStageConfig]) -> None:
     spec = InputSpec.for_teacher(mcfg)
     items = training_items(ctx, cfg)
     model, schedule, log = fit_items(
-        mcfg, items, lambda it: make_sample(it.frame.with_sweeps(cfg.sweeps), spec, it.boxes, it.classes, local=it.local),
+        mcfg, items, functools.partial(training_sample, sweeps=cfg.sweeps, spec=spec),
         frames_per_batch=cfg.frames_per_batch, train_cfg=cfg.train, epochs=cfg.epochs, seed=cfg.seed, work_dir=ctx.work_dir,
-        device=cfg.torch_device("teacher"), precision=cfg.precision, loader_workers=cfg.loader_workers)
+        device=cfg.torch_device("teacher"), precision=cfg.precision, loader_workers=cfg.loader_workers,
+        ranks=cfg.fit_ranks("teacher"))
     calibration = transfer_calibration(model, items, lambda it: make_sample(it.frame.with_sweeps(cfg.sweeps), spec, local=it.local),
                                        cfg.frames_per_batch)
     if calibration is not None:
@@ -218,7 +226,7 @@ def fit(ctx: FitContext[TeacherStageConfig]) -> None:
         "local_queries": int(sum(len(it.local) for it in items)),
         "local_matched": int(sum(int(it.local.matched.sum()) for it in items)),
         "steps": schedule.steps, "history": history_summary(log.read(), cfg.train.log_every),
-        "transfer": None if calibration is None else calibration.to_json(),
+        "transfer": None if calibration is None else calibration.to_json(), **cfg.ranks_info(),
     })
 
 

@@ -14,6 +14,11 @@ Each is left out of the section's dump while it has its default, so configs that
 keep their cache keys; ``device`` is placement (like ``run.workers``), ``precision`` and
 ``threads`` result choices, and each enters the cache key once set. :func:`gpu_resources` is the
 dask resource a section asks for: ``{"GPU": 1}`` unless its device is ``"cpu"``.
+
+:class:`FitSection` is the base of the fit stages' sections (teacher, student): it adds ``ranks``,
+the data-parallel training processes (:mod:`labelfactory.models.distributed`; 1, one process, is
+the default and is left out of the dump; another count changes the weights, so it enters the
+cache key once set).
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from pydantic import Field, field_validator, model_serializer
 
 from labelfactory.config import Section
 from labelfactory.errors import ConfigError
+from labelfactory.models.distributed import check_ranks
 
 _DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 Precision = Literal["fp32", "bf16", "fp16"]
@@ -98,3 +104,19 @@ class TorchSection(Section):
     def torch_device(self, section: str) -> torch.device:
         """This section's device resolved (errors name ``<section>.device``)."""
         return resolve_device(self.device, f"{section}.device")
+
+
+class FitSection(TorchSection):
+    """A fit stage's section: :class:`TorchSection`'s keys plus ``ranks`` (1, left out of the dump at 1)."""
+
+    #: data-parallel training processes (DDP): one per visible GPU on CUDA, gloo processes on the CPU, each on
+    #: `threads` threads; every step trains on `ranks` batches, in 1/ranks of the steps (the weights depend on it).
+    ranks: int = Field(default=1, ge=1, exclude_if=lambda v: v == 1)
+
+    def fit_ranks(self, section: str) -> int:
+        """``ranks`` checked against the device (errors name ``<section>.ranks``)."""
+        return check_ranks(self.ranks, self.torch_device(section), f"{section}.ranks")
+
+    def ranks_info(self) -> dict[str, int]:
+        """The ``model.json`` record of ``ranks``: ``{"ranks": R}`` when trained over R > 1 processes."""
+        return {"ranks": self.ranks} if self.ranks > 1 else {}

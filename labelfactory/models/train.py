@@ -9,7 +9,8 @@ Reproducibility: the batch order is a function of
 are switched on for the run, and checkpoints carry the optimizer and RNG states, so an interrupted run
 resumed from its last checkpoint continues exactly as an uninterrupted one. The intra-op thread count
 is the caller's (a stage fixes it, :mod:`labelfactory.models.threads`); a checkpoint written under
-another count is not resumed (:func:`~labelfactory.models.threads.check_resume`).
+another count is not resumed (:func:`~labelfactory.models.threads.check_resume`). With ``ranks > 1``
+the same loop runs in that many data-parallel processes (:mod:`labelfactory.models.distributed`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from labelfactory.models.batch import Batch
 from labelfactory.models.checkpoint import Model, build_model, checkpoint_path, load_latest_checkpoint, save_checkpoint
 from labelfactory.models.config import TrainConfig
 from labelfactory.models.device import Precision, autocast
+from labelfactory.models.distributed import RankGroup, check_ranks, rank_schedule, run_ranks
 from labelfactory.models.history import HistoryLog
 from labelfactory.models.loader import step_batches
 from labelfactory.models.schedule import FrameBatches, training_schedule
@@ -43,11 +45,14 @@ BatchSource = Sequence[Batch] | Callable[[int], Batch]
 @dataclass
 class TrainResult:
     """``steps``: completed steps; ``resumed_from``: the checkpoint step resumed from (None = fresh);
-    ``history``: per-step loss parts of the steps run in this call (``loss`` = the total)."""
+    ``history``: per-step loss parts of the steps run in this call (``loss`` = the total; with
+    several ranks, the mean over them); ``rank_digests``: with several ranks, each rank's
+    :func:`~labelfactory.models.distributed.params_digest` at the end (all equal), else empty."""
 
     steps: int
     resumed_from: int | None
     history: list[dict[str, float]] = field(default_factory=list)
+    rank_digests: tuple[str, ...] = ()
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -137,6 +142,7 @@ def train(
     device: torch.device | str = "cpu",
     precision: Precision = "fp32",
     loader_workers: int = 0,
+    ranks: int = 1,
 ) -> TrainResult:
     """Train ``model`` in place for ``cfg.steps`` steps (resuming from ``work_dir``'s last good checkpoint).
 
@@ -148,9 +154,28 @@ def train(
     time-boxed runs); the schedule still spans ``cfg.steps``. ``device`` / ``precision``: where the
     steps run and their autocast (module doc). ``loader_workers``: batches built in that many worker
     processes ahead of the step (:func:`~labelfactory.models.loader.step_batches`; 0 = here, when
-    asked; the results are the same). The model is left in eval mode, on ``device``.
+    asked; the results are the same). ``ranks``: the steps run in that many DDP processes, each
+    step on ``ranks`` batches (:mod:`labelfactory.models.distributed`; 1 = here). The model is left
+    in eval mode, on ``device``.
     """
     device = torch.device(device)
+    options = dict(work_dir=work_dir, progress=progress, on_step=on_step, stop_after=stop_after, precision=precision,
+                   loader_workers=loader_workers)
+    if ranks == 1:
+        return _train_loop(model, batches, cfg, device=device, **options)
+    out, digests = run_ranks(_train_loop, model, batches, cfg, ranks=check_ranks(ranks, device), device=device, **options)
+    return TrainResult(**out, rank_digests=tuple(digests))
+
+
+def _train_loop(
+    model: Model, batches: BatchSource, cfg: TrainConfig, *, work_dir: str | Path | None, progress: bool,
+    on_step: Callable[[int, dict[str, float]], None] | None, stop_after: int | None, device: torch.device | None = None,
+    precision: Precision, loader_workers: int, group: RankGroup | None = None,
+) -> TrainResult:
+    """:func:`train`'s loop, in this process (``group`` None) or as one DDP rank of ``group`` (on its
+    device; rank 0 alone checkpoints, reports progress and calls ``on_step``)."""
+    device = group.device if group is not None else device
+    main = group is None or group.main
     model.to(device)
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -164,7 +189,7 @@ def train(
             optimizer.load_state_dict(ckpt["optimizer"])
             torch.set_rng_state(ckpt["torch_rng"])
             start = resumed = int(ckpt["step"])
-            if progress:
+            if progress and main:
                 name = getattr(model, "kind", "model")
                 print(f"[{name}] resumed from step {resumed} of {cfg.steps}", file=sys.stderr, flush=True)
     if resumed is None:
@@ -173,17 +198,26 @@ def train(
     result = TrainResult(steps=start, resumed_from=resumed)
     name = getattr(model, "kind", "model")
     source = batches if callable(batches) else functools.partial(batch_for_step, batches, seed=cfg.seed)
-    built = step_batches(source, start, end, workers=loader_workers, seed=cfg.seed, pin_memory=device.type == "cuda")
-    with deterministic(), _progress_bar(progress, cfg.steps, start, name) as (bar, task), closing(built):
+    loader_seed = cfg.seed
+    loss_of = model.training_loss
+    if group is not None:
+        source, loader_seed, loss_of = group.shard(source), group.loader_seed(cfg.seed), group.wrap(model)
+    built = step_batches(source, start, end, workers=loader_workers, seed=loader_seed, pin_memory=device.type == "cuda")
+    with deterministic(), _progress_bar(progress and main, cfg.steps, start, name) as (bar, task), closing(built):
         for step, host_batch in zip(range(start, end), built):
-            for group in optimizer.param_groups:
-                group["lr"] = cfg.lr * lr_factor(step, cfg)
+            for param_group in optimizer.param_groups:
+                param_group["lr"] = cfg.lr * lr_factor(step, cfg)
             batch = host_batch.to(device)
+            if group is not None:
+                group.reseed(cfg.seed, step)
             with autocast(device, precision):
-                loss, named = model.training_loss(batch, step)
-            parts = {k: float(v) for k, v in named.items()}
-            if not torch.isfinite(loss):
-                raise StageError(f"{name} loss is {float(loss)} (parts {parts})", where=f"{name} training step {step}",
+                loss, named = loss_of(batch, step)
+            if group is None:
+                total, parts = loss, {k: float(v) for k, v in named.items()}
+            else:
+                total, parts = group.mean_parts(loss, named)
+            if not torch.isfinite(total):
+                raise StageError(f"{name} loss is {float(total)} (parts {parts})", where=f"{name} training step {step}",
                                  fix="lower the learning rate or check the training labels for degenerate boxes")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -191,17 +225,17 @@ def train(
                 for params in clip_groups(model):
                     torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             optimizer.step()
-            parts = {"loss": float(loss.detach()), **parts}
+            parts = {"loss": float(total.detach()), **parts}
             result.history.append(parts)
             result.steps = step + 1
-            if on_step is not None:
+            if on_step is not None and main:
                 on_step(step, parts)
             if bar is not None:
                 fields = {}
                 if step == start or (step + 1) % max(cfg.log_every, 1) == 0:
                     fields["losses"] = " ".join(f"{k}={v:.3f}" for k, v in parts.items())
                 bar.update(task, advance=1, **fields)
-            if work_dir is not None and (step + 1 == end or (step + 1) % max(cfg.checkpoint_every, 1) == 0):
+            if main and work_dir is not None and (step + 1 == end or (step + 1) % max(cfg.checkpoint_every, 1) == 0):
                 save_checkpoint(work_dir, step + 1, model, optimizer, cfg.keep_checkpoints)
     model.eval()
     return result
@@ -210,7 +244,7 @@ def train(
 def fit_items(
     model_cfg, items: Sequence, build: Callable, *, frames_per_batch: int, train_cfg: TrainConfig, epochs: float,
     seed: int, work_dir: str | Path, device: torch.device | str = "cpu", precision: Precision = "fp32",
-    loader_workers: int = 0,
+    loader_workers: int = 0, ranks: int = 1,
 ) -> tuple[Model, TrainConfig, HistoryLog]:
     """A fit stage's training: the model of ``model_cfg`` built with ``seed`` and trained in place on
     ``items`` (``build(item)`` makes an item's sample; ``frames_per_batch`` items per step,
@@ -218,12 +252,14 @@ def fit_items(
     passes, at most ``train_cfg.steps`` steps (:func:`~labelfactory.models.schedule.training_schedule`),
     resumable from ``work_dir``, where the losses are logged too, with progress on stderr (a bar on a
     terminal, steady lines elsewhere), on ``device`` at ``precision``, the samples built by
-    ``loader_workers`` processes (:func:`train`). Returns the model
-    (on ``device``), the schedule it ran and the loss log."""
+    ``loader_workers`` processes per rank, over ``ranks`` DDP processes (:func:`train`; the same
+    epochs in ``1 / ranks`` of the steps, :func:`~labelfactory.models.distributed.rank_schedule`;
+    ``build`` must then be picklable). Returns the model (on ``device``), the schedule it ran and
+    the loss log."""
     batches = FrameBatches(items, build, frames_per_batch, train_cfg.seed)
-    schedule = training_schedule(train_cfg, epochs, batches.batches_per_epoch)
+    schedule = rank_schedule(training_schedule(train_cfg, epochs, batches.batches_per_epoch), ranks)
     model = build_model(model_cfg, seed=seed)
     log = HistoryLog(work_dir)
     train(model, batches, schedule, work_dir=work_dir, progress=True, on_step=log, device=device, precision=precision,
-          loader_workers=loader_workers)
+          loader_workers=loader_workers, ranks=ranks)
     return model, schedule, log
