@@ -36,9 +36,12 @@ def prompted_classes(config: Any) -> tuple[str, ...]:
     return tuple(c for c in split.classes if c in wanted)
 
 
-def setup(cfg: Detect2DConfig, config: Any, artifacts: dict[str, Path]) -> Detector2D:
-    """Build the backend once per shard (loads the model / reads the detections file)."""
-    return backends()[cfg.backend].build(cfg, prompted_classes(config), config)
+def setup(cfg: Detect2DConfig, config: Any, artifacts: dict[str, Path], adapter: Any = None) -> Detector2D:
+    """Build the backend once per shard (loads the model / reads the detections file); ``adapter``:
+    the dataset adapter of the shard's frames, passed on to a backend that reads it."""
+    backend = backends()[cfg.backend]
+    extra = {"adapter": adapter} if backend.reads_adapter else {}
+    return backend.build(cfg, prompted_classes(config), config, **extra)
 
 
 def run_frame(ctx: FrameContext[Detect2DConfig]) -> pa.Table:
@@ -67,4 +70,5 @@ STAGE = Stage(name="detect2d", version="1", kind="map", config_type=Detect2DConf
               schema=DETECTIONS_2D, run_frame=run_frame, setup=setup, uses=("classes", "dataset"),
               shard_metadata=detector_metadata, external_inputs=external_inputs,
               resources_for=lambda cfg: backends()[cfg.backend].resources(cfg),  # hf off the CPU: a GPU worker
+              reads_adapter=lambda cfg: backends()[cfg.backend].reads_adapter,  # dataset: 2D boxes of the adapter
               description="open-vocabulary 2D detections per camera image (hf, file, simulated or dataset boxes)")

@@ -5,7 +5,8 @@ box convention of :mod:`labelfactory.geometry.boxes`. Adapters are cheap to cons
 and index files only; sensor files are touched lazily) and picklable, so every dask worker can
 build its own from the dataset config. A kind whose index should be read once, by the driver
 (nuscenes-info: a pickle), offers ``for_frames(frame_ids)``: the adapter restricted to those frames,
-pickling as their parsed records; a source-stage task carries it (:func:`for_worker`).
+pickling as their parsed records; a task of a stage that reads the adapter (the source stage,
+detect2d's ``dataset`` backend: ``Stage.reads_adapter``) carries it (:func:`for_worker`).
 
 Extension by registration: a module of :mod:`labelfactory.data` that defines
 ``ADAPTER = AdapterKind(kind, config_type, build, categories)`` is a dataset kind. Its
@@ -151,7 +152,7 @@ def pickled_index(cfg: DatasetConfig) -> Path | None:
 
 
 def for_worker(adapter: Adapter, frame_ids: list[str]) -> Adapter | None:
-    """What a source-stage task over ``frame_ids`` carries to its worker: ``adapter.for_frames(frame_ids)``
+    """What a task over ``frame_ids`` that reads the adapter carries to its worker: ``adapter.for_frames(frame_ids)``
     where the kind offers it (the worker then reads no dataset index), else None (the worker builds
     its own adapter from the config)."""
     restrict = getattr(adapter, "for_frames", None)

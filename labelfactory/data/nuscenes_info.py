@@ -34,8 +34,9 @@ The .pkl is a Python pickle (mmdetection3d stores its infos so), and a plain ``p
 run code. It is read by :func:`labelfactory.data.safe_pickle.load_data_pickle`, which builds only
 builtin containers/scalars and numpy arrays/scalars and refuses any other class with an error
 naming it, before anything of the file is called; the parsed info is cached per process (by
-path, size, mtime and inode). The driver reads it once per run: a source-stage task carries the
-entries of its frames (:meth:`NuScenesInfoAdapter.for_frames`), so no worker opens the file.
+path, size, mtime and inode). The driver reads it once per run: a task that reads the adapter
+(ingest's, detect2d's with the ``dataset`` backend) carries the entries of its frames
+(:meth:`NuScenesInfoAdapter.for_frames`), so no worker opens the file.
 """
 
 from __future__ import annotations

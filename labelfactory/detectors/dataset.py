@@ -65,9 +65,12 @@ def metadata(dataset_kind: str) -> dict[str, str]:
             "detector_note": f"2D boxes are the dataset's own annotations ({dataset_kind}), score 1.0"}
 
 
-def _build(section, classes: tuple[str, ...], config) -> DatasetDetector:
+def _build(section, classes: tuple[str, ...], config, adapter=None) -> DatasetDetector:
+    """Over ``adapter``: in a run, the driver's adapter of the shard's frames (a nuscenes-info
+    worker never opens the ``.pkl``); outside one (None), the adapter built from ``config.dataset``."""
     vocabulary = config.classes.vocabulary_obj()
-    return DatasetDetector(make_adapter(config.dataset, vocabulary), classes, vocabulary)
+    return DatasetDetector(adapter if adapter is not None else make_adapter(config.dataset, vocabulary), classes,
+                           vocabulary)
 
 
-BACKEND = Backend("dataset", _build, lambda section: metadata("adapter annotations_2d"))
+BACKEND = Backend("dataset", _build, lambda section: metadata("adapter annotations_2d"), reads_adapter=True)

@@ -24,9 +24,10 @@ Images the map does not know are *unmatched*: logged as a warning and counted in
 metadata. A frame (or a camera of it) that the file does not cover at all raises
 :class:`DataError` (formats with an image list only: ``coco``, ``sam3``), so a partial export
 never silently reads as "nothing detected". For every format, a file whose frames cover less
-than ``min_frame_fraction`` of the run's frames (none at all, e.g. another dataset's export)
-raises a :class:`DataError` naming what it did match, and detections whose camera names differ
-from the frame's only in case (``cam_front``) are an error, not zero detections.
+than ``min_frame_fraction`` of the run's frames (as ingest recorded them in the run store; none
+at all, e.g. another dataset's export) raises a :class:`DataError` naming what it did match, and
+detections whose camera names differ from the frame's only in case (``cam_front``) are an error,
+not zero detections.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from labelfactory.data.frame import Frame
 from labelfactory.detectors.base import Detections2D, file_digest
 from labelfactory.detectors.formats import ClassResolver, ImageMap, read_coco, read_parquet, read_sam3
 from labelfactory.detectors.registry import Backend
-from labelfactory.errors import ConfigError, DataError, LabelFactoryError, UnknownClassError
+from labelfactory.errors import ConfigError, DataError, UnknownClassError
 
 log = logging.getLogger(__name__)
 
@@ -270,29 +271,20 @@ def check_run_coverage(index: DetectionIndex, run_frames: list[str], min_fractio
 
 
 def _run_frames(config) -> list[str] | None:
-    """The run's frame ids from its dataset adapter; None outside a run (a ``config`` without a
-    ``run`` section or a dataset that cannot be listed; in a run, ingest has listed it already).
-    Cached per process by the dataset config and the stats of its root folder's entries."""
-    dataset = getattr(config, "dataset", None)
-    if dataset is None or getattr(config, "run", None) is None:
+    """The run's frame ids as its source stage (ingest) recorded them, in shard order (the frame
+    lists of its manifest records under ``config.run.dir``), or None outside a run (a ``config``
+    without a ``run`` section, or a run whose source stage has recorded nothing). The dataset
+    adapter is never built here: on a worker that would read the dataset's index (a nuscenes-info
+    ``.pkl``) once more."""
+    run = getattr(config, "run", None)
+    if run is None or not str(getattr(run, "dir", "")):
         return None
-    root = Path(dataset.root)
-    try:
-        stamp = tuple(sorted((p.name, p.stat().st_mtime_ns) for p in root.iterdir())) if root.is_dir() else ()
-    except OSError:
-        stamp = ()
-    frames = _listed_frames(dataset.model_dump_json(), stamp)
-    return None if frames is None else list(frames)
+    from labelfactory.stages import all_stages
+    from labelfactory.store.run import RunStore
 
-
-@lru_cache(maxsize=4)
-def _listed_frames(dataset_json: str, stamp: tuple) -> tuple[str, ...] | None:
-    from labelfactory.data.adapters import DatasetConfig, make_adapter
-
-    try:
-        return tuple(make_adapter(DatasetConfig.model_validate_json(dataset_json)).list_frames())
-    except LabelFactoryError:
-        return None
+    source = next((name for name, st in all_stages().items() if st.kind == "source"), None)
+    frames = RunStore(run.dir).recorded_frames(source) if source is not None else []
+    return frames or None
 
 
 def _build(section, classes: tuple[str, ...], config) -> FileDetector:

@@ -47,6 +47,9 @@ class Backend:
     on a GPU). ``nms_iou``: the default of ``detect2d.nms_iou`` under this backend.
     ``moved_keys``: keys of its table that were ``[detect2d]`` keys before the section became a
     union (the old spelling is refused naming the new key; cache keys still hash them there).
+    ``reads_adapter``: the backend reads the dataset adapter (its 2D annotations); ``build`` then
+    also receives ``adapter=``, the driver's adapter of the shard's frames in a run (so no worker
+    reads the dataset's index), None outside one.
     """
 
     name: str
@@ -57,6 +60,7 @@ class Backend:
     resources: Callable[[Any], dict[str, float]] = _no_resources
     nms_iou: float = 0.5
     moved_keys: tuple[str, ...] = ()
+    reads_adapter: bool = False
 
 
 @cache

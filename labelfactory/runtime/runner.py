@@ -163,7 +163,8 @@ class Runner:
         artifacts = {n: str(self.store.artifact_dir(n)) for n in stage.inputs if self.stages[n].kind == "fit"}
         from labelfactory.data.adapters import for_worker
 
-        adapter = self.planner.adapter() if stage.kind == "source" else None  # its index read once, here
+        reads = stage.reads_adapter_of(getattr(self.config, stage.name, None))
+        adapter = self.planner.adapter() if reads else None  # its index read once, here
         tasks = [ShardTask(str(self.store.root), stage.name, p.shard, p.frames, asdict(p.key), cfg_dict, p.upstream_files,
                            artifacts, self.config.run.on_error, p.excluded, self._token,
                            for_worker(adapter, p.frames) if adapter is not None else None) for p in todo]

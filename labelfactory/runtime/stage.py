@@ -132,6 +132,11 @@ class Stage:
     ``ctx.count_dropped`` is stored next to them. ``external_inputs(cfg)``: files or folders
     outside the run that the config points at (imported detections, model weights); their
     content fingerprints join the cache key, so replacing a file under the same path recomputes.
+    ``reads_adapter(cfg)``: True when the stage's tasks read the dataset adapter itself, not just
+    the frame index (detect2d's ``dataset`` backend: the dataset's 2D boxes); each task then carries
+    the driver's adapter of its frames (:func:`labelfactory.data.adapters.for_worker`), so no worker
+    reads the dataset's index again, and ``setup`` receives it as ``adapter=`` (None where
+    ``reads_adapter(cfg)`` is false). The source stage's tasks always read it (:meth:`reads_adapter_of`).
     """
 
     name: str
@@ -149,6 +154,7 @@ class Stage:
     resources_for: Callable[[BaseModel], dict[str, float]] | None = None
     shard_metadata: Callable[[BaseModel], dict[str, str]] | None = None
     external_inputs: Callable[[BaseModel], list[str]] | None = None
+    reads_adapter: Callable[[BaseModel], bool] | None = None
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -161,6 +167,10 @@ class Stage:
             raise TypeError(f"{self.kind} stage {self.name} needs {' and '.join(missing)}")
         if self.kind == "source" and self.inputs:
             raise TypeError(f"source stage {self.name} reads no other stage")
+
+    def reads_adapter_of(self, cfg: BaseModel) -> bool:
+        """Do this stage's tasks under its section ``cfg`` read the dataset adapter?"""
+        return self.kind == "source" or (self.reads_adapter is not None and bool(self.reads_adapter(cfg)))
 
     def resources_of(self, cfg: BaseModel) -> dict[str, float]:
         """The dask worker resources of this stage's tasks under its section ``cfg``."""

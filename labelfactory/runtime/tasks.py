@@ -43,7 +43,7 @@ class ShardTask:
     on_error: str = "fail"
     excluded: list[dict] = field(default_factory=list)  # frames failed upstream: {frame_id, error, message}
     run_token: str = ""  # one per Runner.run: worker-side caches never outlive a run
-    adapter: object = None  # source stage: the driver's adapter of these frames (data.adapters.for_worker), or None
+    adapter: object = None  # Stage.reads_adapter: the driver's adapter of these frames (adapters.for_worker), or None
 
 
 class FrameFailed(StageError):
@@ -90,11 +90,19 @@ def _cached_adapter(dataset_cfg, run_token: str, classes_cfg=None):
     return _ADAPTERS[key]
 
 
-def _frame_source(task: ShardTask, cfg, stage: Stage, source: str):
-    """Callable frame_id -> Frame: the dataset adapter for the source stage, the source stage's
-    rows (the frame index) otherwise."""
+def _task_adapter(task: ShardTask, cfg, stage: Stage, stage_cfg):
+    """The dataset adapter the task reads (:meth:`Stage.reads_adapter_of`): the driver's adapter of
+    its frames where it carries one, else this process's of the run; None for a stage that does not."""
+    if not stage.reads_adapter_of(stage_cfg):
+        return None
+    return task.adapter or _cached_adapter(cfg.dataset, task.run_token, cfg.classes)
+
+
+def _frame_source(task: ShardTask, stage: Stage, source: str, adapter):
+    """Callable frame_id -> Frame: the task's dataset adapter for the source stage, the source
+    stage's rows (the frame index) otherwise."""
     if stage.kind == "source":
-        return (task.adapter or _cached_adapter(cfg.dataset, task.run_token, cfg.classes)).load
+        return adapter.load
     from labelfactory.data.rows import frame_from_row
     from labelfactory.schemas import FRAMES
 
@@ -192,8 +200,10 @@ def execute_shard(task: ShardTask) -> dict:
     artifacts = {k: Path(v) for k, v in task.artifacts.items()}
     upstream = {name: pa.concat_tables([read_shard(p, stages[name].schema, stage=name) for p in paths])
                 for name, paths in task.upstream_files.items() if name in stage.inputs}
-    load_frame = _frame_source(task, cfg, stage, source)
-    state = stage.setup(stage_cfg, cfg, artifacts) if stage.setup else None
+    adapter = _task_adapter(task, cfg, stage, stage_cfg)
+    load_frame = _frame_source(task, stage, source, adapter)
+    extra = {"adapter": adapter} if stage.reads_adapter is not None else {}
+    state = stage.setup(stage_cfg, cfg, artifacts, **extra) if stage.setup else None
 
     def make_ctx(frame_ids: list[str]) -> dict:
         return {"section": stage_cfg, "run_config": cfg, "artifacts": artifacts, "state": state,

@@ -203,6 +203,11 @@ class RunStore:
     def records(self, stage: str) -> dict[str, ShardRecord]:
         return read_records(self.stage_dir(stage))
 
+    def recorded_frames(self, stage: str) -> list[str]:
+        """Frame ids of ``stage``'s recorded shards in shard order, from the records' frame lists
+        (no shard is opened); empty when nothing is recorded."""
+        return [f for _, rec in sorted(self.records(stage).items()) for f in rec.frames]
+
     def finished_shards(self, stage: str) -> int:
         """Shards of ``stage`` recorded and renamed into place (a kill between a shard's record and
         its rename leaves a record without a file: not finished, recomputed on the next run)."""
