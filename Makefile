@@ -44,7 +44,7 @@ demo: $(STAMP)  ## [~2-3 min] synthetic dataset -> every stage -> reports; ends 
 	$(call LFRUN,report proposals --stage gbs)
 	$(call LFRUN,report proposals --stage fuse)
 	$(call LFRUN,viz --stage fuse --frames 2)
-	$(call LFRUN,eval --stage predict)
+	$(call LFRUN,eval --stage predict --frames heldout)
 	$(call LFRUN,report heldout)
 	@echo "demo done: see $(RUN)/reports/ and $(RUN)/viz/"
 
@@ -61,8 +61,8 @@ $(STAGES): $(STAMP)
 report: gbs  ## [seconds after gbs] proposal-quality report of RUN's gbs stage
 	$(call LFRUN,report proposals --stage gbs)
 
-eval: predict  ## [seconds after predict] nuScenes mAP/NDS, AP seen/unseen of the student
-	$(call LFRUN,eval --stage predict)
+eval: predict  ## [seconds after predict] nuScenes mAP/NDS, AP seen/unseen of the student on the held-out scenes
+	$(call LFRUN,eval --stage predict --frames heldout)
 
 viz: $(STAMP)  ## [seconds] BEV + camera PNGs of the first frames of RUN
 	$(call LFRUN,viz --stage fuse --frames 4)

@@ -392,6 +392,8 @@ def eval_cmd(
     set_: SetOpt = None,
     stage: Annotated[str, typer.Option("--stage", help=f"stage whose boxes are scored: {_BOX_STAGES}")] = "fuse",
     out: Annotated[Optional[Path], typer.Option("--out", help="output folder (default RUN/reports/eval_STAGE)")] = None,
+    frames: Annotated[str, typer.Option("--frames", help="frames scored: all, heldout (scenes of [holdout], nothing "
+                                                         "trained on them) or train")] = "all",
     allow_stale: AllowStaleOpt = False,
 ):
     """nuScenes mAP / NDS (devkit-exact), AP on seen and unseen classes, per-class table."""
@@ -400,7 +402,7 @@ def eval_cmd(
 
     cfg = _load(config, set_)
     check_box_stage(stage)
-    _, paths = eval_stage(cfg, stage, out, allow_stale=allow_stale)
+    _, paths = eval_stage(cfg, stage, out, allow_stale=allow_stale, frame_set=frames)
     console.print(paths["markdown"].read_text(), highlight=False, markup=False)
 
 

@@ -66,11 +66,39 @@ def _copies_note(copies: int, sources: tuple[str, ...], split) -> str:
             "nothing about this stage; AP_unseen scores its pseudo labels.")
 
 
+#: The frame sets ``eval --frames`` scores: every frame, the held-out scenes' (``[holdout]``:
+#: nothing trained on them) or the training scenes' frames (the learned stages saw their labels).
+FRAME_SETS: tuple[str, ...] = ("all", "heldout", "train")
+
+
+def select_frames(frames_tbl: pa.Table, holdout, which: str) -> tuple[list[str] | None, str]:
+    """The frame ids of the :data:`FRAME_SETS` entry ``which`` (None: all) and the line that says
+    what was scored; an empty set is an error naming the fix."""
+    if which not in FRAME_SETS:
+        raise ConfigError(f"no frame set {which!r}", where="--frames", fix=f"use one of {', '.join(FRAME_SETS)}")
+    ids = frames_tbl.column("frame_id").to_pylist()
+    val = [f for f, s in zip(ids, frames_tbl.column("scene_id").to_pylist()) if holdout.is_val(s)]
+    train = len(ids) - len(val)
+    if which == "all":
+        return None, (f"Scored frames: all {len(ids)} ({len(val)} of held-out scenes, {train} of training scenes, whose "
+                      "labels the learned stages trained on; `--frames heldout` scores the held-out ones alone).")
+    chosen = val if which == "heldout" else sorted(set(ids) - set(val), key=ids.index)
+    if not chosen:
+        raise ConfigError(f"the run has no {'held-out' if which == 'heldout' else 'training'} frames to score",
+                          where="holdout", fix="list scenes in holdout.val_scenes or raise holdout.val_fraction"
+                          if which == "heldout" else "hold out fewer scenes")
+    what = "held-out scenes (nothing trained on them)" if which == "heldout" else "training scenes"
+    return chosen, f"Scored frames: the {len(chosen)} of {len(ids)} frames of {what}."
+
+
 def eval_stage(config, stage: str, out_dir: Path | None = None, frames: list[str] | None = None,
-               exclude_sources: tuple[str, ...] = ("gt",), allow_stale: bool = False) -> tuple[DetectionMetrics, dict[str, Path]]:
+               exclude_sources: tuple[str, ...] = ("gt",), allow_stale: bool = False,
+               frame_set: str | None = None) -> tuple[DetectionMetrics, dict[str, Path]]:
     """Evaluate ``stage`` of a run; writes ``metrics.json`` and ``metrics.md`` into ``out_dir``.
-    The nuScenes metric knows the nuscenes vocabulary only: another vocabulary is refused. A stage
-    not fresh for ``config`` is refused unless ``allow_stale`` (then a warning):
+    ``frames`` (ids) or ``frame_set`` (a :data:`FRAME_SETS` name, :func:`select_frames`) restrict
+    the scored frames; with ``frame_set`` the Markdown says which were scored. The nuScenes metric
+    knows the nuscenes vocabulary only: another vocabulary is refused. A stage not fresh for
+    ``config`` is refused unless ``allow_stale`` (then a warning):
     :func:`~labelfactory.runtime.planner.require_fresh`."""
     from labelfactory.runtime.planner import require_fresh
 
@@ -83,6 +111,11 @@ def eval_stage(config, stage: str, out_dir: Path | None = None, frames: list[str
     require_fresh(config, [stage], allow_stale)
     store = RunStore(config.run.dir)
     frames_tbl = store.read_table("ingest")
+    scored = None
+    if frame_set is not None:
+        if frames is not None:
+            raise ValueError("give frames or frame_set, not both")
+        frames, scored = select_frames(frames_tbl, config.holdout, frame_set)
     pred = store.read_table(stage)
     rows = pred.num_rows
     if "source" in pred.column_names and exclude_sources:
@@ -94,11 +127,13 @@ def eval_stage(config, stage: str, out_dir: Path | None = None, frames: list[str
     md = f"# nuScenes detection metrics: {stage}\n\n{summary_table(metrics, split)}\n\n{per_class_table(metrics, split)}\n"
     if rows > pred.num_rows:
         md = md.replace("\n\n", f"\n\n{_copies_note(rows - pred.num_rows, exclude_sources, split)}\n\n", 1)
+    if scored:
+        md = md.replace("\n\n", f"\n\n{scored}\n\n", 1)
     kitti = eval_kitti_run(config, frames_tbl, pred, frames)
     if kitti is not None:
         md += f"\n# KITTI AP_R40 (3D and BEV): {stage}\n\n{kitti_table(kitti)}\n"
     (out_dir / "metrics.md").write_text(md)
-    summary = {"stage": stage, "mAP": metrics.mean_ap, "NDS": metrics.nd_score, "AP_seen": metrics.ap_seen(split),
+    summary = {"stage": stage, "frames": frame_set or ("given" if frames is not None else "all"), "mAP": metrics.mean_ap, "NDS": metrics.nd_score, "AP_seen": metrics.ap_seen(split),
                "AP_unseen": metrics.ap_unseen(split), "label_aps": metrics.mean_dist_aps, "tp_errors": metrics.tp_errors}
     if kitti is not None:
         summary["kitti_ap_r40"] = kitti.ap

@@ -39,6 +39,37 @@ def test_fuse_consumes_refine(chain_run):
         assert math.isclose(src["x"], row["x"]) and math.isclose(src["score"], row["score"])
 
 
+def test_eval_frame_sets_say_what_was_scored(chain_run, tmp_path):
+    cfg, run_dir = chain_run
+    ingest = read_stage(run_dir / "ingest")
+    held = val_frames(ingest, cfg.holdout)
+    by_ids, _ = eval_stage(cfg, "predict", tmp_path / "ids", frames=held)
+    by_set, paths = eval_stage(cfg, "predict", tmp_path / "set", frame_set="heldout")
+    assert by_set.mean_ap == by_ids.mean_ap and by_set.nd_score == by_ids.nd_score
+    md = paths["markdown"].read_text()
+    assert f"Scored frames: the {len(held)} of {ingest.num_rows} frames of held-out scenes" in md
+    assert json.loads(paths["json"].read_text())["frames"] == "heldout"
+    _, paths = eval_stage(cfg, "predict", tmp_path / "all", frame_set="all")
+    train = ingest.num_rows - len(held)
+    assert f"all {ingest.num_rows} ({len(held)} of held-out scenes, {train} of training scenes" in paths["markdown"].read_text()
+    _, paths = eval_stage(cfg, "predict", tmp_path / "train", frame_set="train")
+    assert f"the {train} of {ingest.num_rows} frames of training scenes" in paths["markdown"].read_text()
+
+
+def test_eval_frame_set_errors_name_the_fix(chain_run, tmp_path):
+    import pytest
+
+    from labelfactory.errors import ConfigError
+
+    cfg, _ = chain_run
+    with pytest.raises(ConfigError, match="no frame set 'val'"):
+        eval_stage(cfg, "predict", tmp_path, frame_set="val")
+    no_holdout = cfg.model_copy(update={"holdout": cfg.holdout.model_copy(update={"val_scenes": [], "val_fraction": 0.0})})
+    with pytest.raises(ConfigError, match="no held-out frames") as err:
+        eval_stage(no_holdout, "predict", tmp_path, frame_set="heldout", allow_stale=True)
+    assert "holdout.val_scenes" in err.value.fix
+
+
 def test_eval_and_pool_report_on_held_out_frames(chain_run, tmp_path):
     cfg, run_dir = chain_run
     frames = val_frames(read_stage(run_dir / "ingest"), cfg.holdout)
