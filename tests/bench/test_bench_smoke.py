@@ -1,6 +1,7 @@
 """Every benchmark script runs: ``bench/<name>.py --smoke`` (tiny sizes, no timing asserts) must
 exit 0, so a script cannot rot between the times someone reads its numbers. A new script takes
-``--smoke`` too (or gets its tiny arguments in :data:`SMOKE_ARGS`)."""
+``--smoke`` too (or gets its tiny arguments in :data:`SMOKE_ARGS`); :data:`SMOKE_CHECKS` holds what
+a script's smoke output must show beyond that (its sections ran)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,21 @@ SMOKE_ARGS: dict[str, list[str]] = {"gbs_memory.py": ["--boxes", "20", "40"]}
 SCRIPTS = sorted(p.name for p in BENCH.glob("*.py"))
 
 
+def check_scale(stdout: str) -> None:
+    """bench/scale.py: the dask comparison ran on one warm cluster, its start-up reported apart,
+    with a row for every sharded (non-fit) stage."""
+    from labelfactory.stages import all_stages
+
+    marker = "cluster start-up (not in the rows)"
+    assert marker in stdout, "no dask comparison on a warm cluster in the output"
+    table = stdout.split(marker, 1)[1].split("| **all of them**", 1)[0]
+    rows = [line.split("|")[1].strip() for line in table.splitlines() if line.startswith("| ")][1:]  # less the header
+    assert rows == [n for n, s in all_stages().items() if s.kind != "fit"]
+
+
+SMOKE_CHECKS = {"scale.py": check_scale}
+
+
 def test_there_are_bench_scripts():
     assert {"pipeline.py", "models.py", "gbs.py"} <= set(SCRIPTS)
 
@@ -32,3 +48,5 @@ def test_bench_script_runs_in_smoke_mode(script, tmp_path):
     tail = (proc.stdout + proc.stderr)[-3000:]
     assert proc.returncode == 0, f"bench/{script} {' '.join(args)} failed (exit {proc.returncode}):\n{tail}"
     assert proc.stdout.strip(), f"bench/{script} printed nothing"
+    if script in SMOKE_CHECKS:
+        SMOKE_CHECKS[script](proc.stdout)
