@@ -95,9 +95,12 @@ example-nuscenes: $(STAMP)  ## [~1 min] nuScenes-info example (1 real keyframe, 
 bench: $(STAMP)  ## [minutes] benchmark tables (bench/*.py)
 	for b in bench/*.py; do echo "== $$b"; OMP_NUM_THREADS=1 $(PY) $$b || exit 1; done
 
-.PHONY: bench-scale
-bench-scale: $(STAMP)  ## [~30 min] every stage at nuScenes size (bench/scale.py; ARGS="--frames 8")
+.PHONY: bench-scale bench-dask
+bench-scale: $(STAMP)  ## [~30 min] every stage at nuScenes size (bench/scale.py; options in ARGS, e.g. ARGS="--frames 8")
 	OMP_NUM_THREADS=1 $(PY) bench/scale.py $(ARGS)
+
+bench-dask: $(STAMP)  ## [~15 min, quiet machine] map stages serial vs 2 warm dask workers, 200 frames (docs/scaling.md)
+	OMP_NUM_THREADS=1 $(PY) bench/scale.py --frames 200 --scenes 8 --shard-size 25 --workers 2 --train-steps 20 --no-models $(ARGS)
 
 clean:  ## [instant] remove RUN
 	rm -rf $(RUN)
