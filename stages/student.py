@@ -155,6 +155,6 @@ STAGE = Stage(
     inputs=("ingest", "gbs", "track", "teacher_heatmaps"),
     fit=fit,
     uses=("classes", "holdout"),
-    resources_for=lambda cfg: gpu_resources(cfg.device),  # a GPU worker unless device = "cpu"
+    resources_for=lambda cfg: gpu_resources(cfg.device, cfg.ranks),  # a GPU per rank unless device = "cpu"
     description="train the LiDAR CenterPoint student on seen GT + a pseudo-label pool (train scenes)",
 )

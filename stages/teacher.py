@@ -274,6 +274,6 @@ STAGE = Stage(
     inputs=("ingest", "gbs", "match"),
     fit=fit,
     uses=("classes", "holdout"),
-    resources_for=lambda cfg: gpu_resources(cfg.device),  # a GPU worker unless device = "cpu"
+    resources_for=lambda cfg: gpu_resources(cfg.device, cfg.ranks),  # a GPU per rank unless device = "cpu"
     description="train the BEVOpen3D teacher on seen GT + unseen GBS pseudo labels (train scenes)",
 )

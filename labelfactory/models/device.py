@@ -13,7 +13,8 @@
 Each is left out of the section's dump while it has its default, so configs that do not set them
 keep their cache keys; ``device`` is placement (like ``run.workers``), ``precision`` and
 ``threads`` result choices, and each enters the cache key once set. :func:`gpu_resources` is the
-dask resource a section asks for: ``{"GPU": 1}`` unless its device is ``"cpu"``.
+dask resource a section asks for: ``{"GPU": 1}`` (``ranks`` GPUs for a fit stage) unless its
+device is ``"cpu"``.
 
 :class:`FitSection` is the base of the fit stages' sections (teacher, student): it adds ``ranks``,
 the data-parallel training processes (:mod:`labelfactory.models.distributed`; 1, one process, is
@@ -70,9 +71,9 @@ def autocast(device: torch.device, precision: Precision):
     return torch.autocast(device_type=device.type, dtype=_AUTOCAST_DTYPES[precision])
 
 
-def gpu_resources(device: str) -> dict[str, float]:
-    """The dask worker resources a stage running on ``device`` asks for."""
-    return {} if device == "cpu" else {"GPU": 1}
+def gpu_resources(device: str, ranks: int = 1) -> dict[str, float]:
+    """The dask worker resources a stage running on ``device`` asks for: a GPU per training rank."""
+    return {} if device == "cpu" else {"GPU": ranks}
 
 
 class TorchSection(Section):

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import logging
 import math
 import multiprocessing
 import pickle
@@ -49,6 +50,7 @@ from labelfactory.errors import ConfigError, LabelFactoryError, StageError
 from labelfactory.models.config import TrainConfig
 from labelfactory.models.loader import step_seed
 
+log = logging.getLogger(__name__)
 #: How long a rank waits for the others at start-up and in a collective before it gives up.
 TIMEOUT = timedelta(minutes=30)
 _RESULT, _STORE = "result.pt", "store"
@@ -213,9 +215,10 @@ def _rank_failure(exc: Exception, scratch: Path, world: int, name: str) -> Label
         return StageError(f"the rank died ({how}); the other ranks were stopped", where=where,
                           fix="a rank killed by the system is often out of memory: lower frames_per_batch or ranks; "
                               "rerun to resume from the last checkpoint")
+    log.warning("%s failed:%s", where, exc)  # the rank's traceback
     lines = [ln for ln in str(exc).strip().splitlines() if ln.strip()]
     return StageError(f"the rank failed: {lines[-1] if lines else exc}; the other ranks were stopped", where=where,
-                      fix="the rank's traceback is printed above; rerun with ranks = 1 to debug it in one process")
+                      fix="the rank's traceback is in the log; rerun with ranks = 1 to debug it in one process")
 
 
 def run_ranks(loop: Callable, model: torch.nn.Module, batches: Any, cfg: TrainConfig, *, ranks: int,

@@ -12,11 +12,13 @@ import labelfactory.stages.predict as predict_stage
 import labelfactory.stages.student as student_stage
 import labelfactory.stages.teacher as teacher_stage
 from labelfactory.config import canonical_hash
+from labelfactory.data.rows import frame_from_row
 from labelfactory.models import load_model
 from labelfactory.runtime.stage import FrameContext
-from labelfactory.data.rows import frame_from_row
+from labelfactory.stages import all_stages
 from labelfactory.store.shards import read_stage
 from tests.learning.conftest import VAL_SCENE, fit_context
+from tests.learning.test_teacher_stage import upstream  # noqa: F401  (the module fixture: ingest ... match)
 
 
 @pytest.mark.parametrize("section", [teacher_stage.TeacherStageConfig, student_stage.StudentStageConfig])
@@ -28,6 +30,14 @@ def test_one_rank_keeps_the_cache_key_and_another_count_changes_it(section):
     assert section(ranks=2).ranks_info() == {"ranks": 2} and section().ranks_info() == {}
     with pytest.raises(ValidationError):
         section(ranks=0)
+
+
+@pytest.mark.parametrize("name", ["teacher", "student"])
+def test_a_fit_stage_asks_dask_for_a_gpu_per_rank(name):
+    stage = all_stages()[name]
+    assert stage.resources_for(stage.config_type(device="cuda", ranks=2)) == {"GPU": 2}
+    assert stage.resources_for(stage.config_type(device="cuda")) == {"GPU": 1}
+    assert stage.resources_for(stage.config_type(device="cpu", ranks=2)) == {}
 
 
 def test_the_student_trains_over_two_ranks_and_its_artifact_predicts(chain_run, tmp_path):
@@ -48,3 +58,13 @@ def test_the_student_trains_over_two_ranks_and_its_artifact_predicts(chain_run, 
     frame = frame_from_row(row)
     out = predict_stage.run_frame(FrameContext(frame.frame_id, frame, cfg.predict, cfg, {}, artifacts, state))
     assert out.num_rows > 0 and np.isfinite(out["x"].to_numpy()).all()
+
+
+def test_the_teacher_trains_over_two_ranks_with_loader_workers_of_their_own(learning_config, upstream, tmp_path):
+    cfg = learning_config("teacher.ranks=2", "teacher.loader_workers=1", run_dir=upstream, teacher_steps=4)
+    ctx = fit_context(cfg, upstream, "teacher", tmp_path / "out", tmp_path / "work")
+    teacher_stage.fit(ctx)
+    info = json.loads((ctx.out_dir / "model.json").read_text())
+    assert info["ranks"] == 2 and info["steps"] == 2 and info["history"]["steps"] == 2
+    assert (ctx.work_dir / "ckpt-00000002.pt").exists()
+    assert load_model(ctx.out_dir / "model.pt").kind == "teacher"

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import signal
 
@@ -14,6 +13,7 @@ from labelfactory.errors import ConfigError, DataError, StageError
 from labelfactory.models import TrainConfig, build_model, collate, train
 from labelfactory.models.distributed import check_ranks, params_digest, rank_schedule
 from labelfactory.models.schedule import FrameBatches
+from tests.models.daemon import in_a_daemon
 from tests.models.test_student import CFG, sample
 
 STEPS = TrainConfig(steps=4, lr=3e-3, warmup_steps=1, checkpoint_every=2, keep_checkpoints=3, seed=4)
@@ -99,13 +99,17 @@ class _Failing:
         if step == self.bad:
             if self.how == "kill":
                 os.kill(os.getpid(), signal.SIGKILL)
+            if self.how == "bug":
+                raise ValueError("a bug in the batch builder")
             raise DataError("the frame cannot be read", where="frame f3", fix="check the file")
         return collate([sample(step % 4)])
 
 
-def test_a_rank_that_dies_is_a_stage_error_naming_it():
-    with pytest.raises(StageError, match=r"rank 1 of 2.*died \(signal SIGKILL\)"):
-        train(build_model(CFG, 0), _Failing(3, "kill"), STEPS, ranks=2)  # batch 3 = step 1 of rank 1
+@pytest.mark.parametrize("how,message", [("kill", r"rank 1 of 2: the rank died \(signal SIGKILL\)"),
+                                         ("bug", r"rank 1 of 2: the rank failed: ValueError: a bug in the batch builder")])
+def test_a_rank_that_dies_or_fails_is_a_stage_error_naming_it(how, message):
+    with pytest.raises(StageError, match=message):
+        train(build_model(CFG, 0), _Failing(3, how), STEPS, ranks=2)  # batch 3 = step 1 of rank 1
 
 
 def test_a_ranks_own_error_is_raised_unchanged():
@@ -120,22 +124,10 @@ def test_unpicklable_batches_are_refused_before_any_rank_starts():
         train(build_model(CFG, 0), lambda step: source(step), STEPS, ranks=2)
 
 
-def _train_in_a_daemon(queue) -> None:
-    try:
-        train(build_model(CFG, 0), batches(), STEPS, ranks=2)
-        queue.put("trained")
-    except StageError as exc:
-        queue.put(str(exc))
-
-
 def test_a_daemonic_process_cannot_start_ranks_and_says_how_to_allow_them():
-    ctx = multiprocessing.get_context("fork")
-    queue = ctx.Queue()
-    proc = ctx.Process(target=_train_in_a_daemon, args=(queue,), daemon=True)
-    proc.start()
-    message = queue.get(timeout=120)
-    proc.join()
-    assert "daemonic" in message and "DASK_DISTRIBUTED__WORKER__DAEMON=False" in message
+    message = in_a_daemon(lambda: train(build_model(CFG, 0), batches(), STEPS, ranks=2))
+    assert message.startswith("StageError(") and "daemonic" in message
+    assert "DASK_DISTRIBUTED__WORKER__DAEMON=False" in message
 
 
 def test_check_ranks_allows_one_rank_per_visible_gpu():

@@ -77,24 +77,11 @@ def test_training_rng_is_untouched_by_the_loader():
     assert torch.equal(torch.get_rng_state(), before)
 
 
-def _in_a_daemon(queue) -> None:
-    try:
-        queue.put(list(step_batches(int, 0, 4, workers=2)))
-    except BaseException as exc:  # noqa: BLE001 - reported to the test
-        queue.put(repr(exc))
-
-
 def test_a_daemonic_process_builds_in_process():
     """dask workers are daemonic (no children): the loader falls back to in-process batches."""
-    import multiprocessing
+    from tests.models.daemon import in_a_daemon
 
-    ctx = multiprocessing.get_context("fork")
-    queue = ctx.Queue()
-    proc = ctx.Process(target=_in_a_daemon, args=(queue,), daemon=True)
-    proc.start()
-    got = queue.get(timeout=120)
-    proc.join(timeout=60)
-    assert got == [0, 1, 2, 3]
+    assert in_a_daemon(lambda: list(step_batches(int, 0, 4, workers=2))) == [0, 1, 2, 3]
 
 
 def failing(step: int):
