@@ -3,6 +3,9 @@
 * :func:`is_train_frame`: frames of scenes the holdout does not reserve for validation.
 * :func:`seen_gt`: the only GT a learning stage may read (seen classes, with LiDAR support);
   unseen-class GT is dropped before anything looks at it.
+* :func:`all_class_gt_reading_unseen`: the one exception, the GT of every split class, unseen
+  included, for the oracle (upper-bound) student of the ablation only (``student.labels =
+  "all_gt"``); no pseudo-label stage reads it.
 * :func:`pseudo_labels`: the unseen-class boxes of a proposal source that stand in for the
   missing unseen-class GT.
 * :func:`training_targets`: seen GT + pseudo labels as one target set with their velocities
@@ -41,6 +44,18 @@ def seen_gt(frame: Frame, split: Split, min_points: int = 1) -> GTBoxes:
     learning stage may read (unseen-class GT is dropped before anything looks at it)."""
     gt = frame.gt
     keep = split.seen_mask(gt.classes) & (gt.num_points >= min_points)
+    return gt.select(keep)
+
+
+def all_class_gt_reading_unseen(frame: Frame, split: Split, min_points: int = 1) -> GTBoxes:
+    """The frame's GT of every class of ``split`` (seen *and unseen*) with at least ``min_points``
+    LiDAR points: the oracle's training labels, the explicit exception to :func:`seen_gt`'s rule.
+
+    Only ``student.labels = "all_gt"`` (the ablation's upper-bound row) calls it, so that
+    ``AP_unseen(variant) / AP_unseen(oracle)`` measures how far pseudo labels go; a result trained
+    on it is not open-world."""
+    gt = frame.gt
+    keep = (split.seen_mask(gt.classes) | split.unseen_mask(gt.classes)) & (gt.num_points >= min_points)
     return gt.select(keep)
 
 

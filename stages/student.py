@@ -6,10 +6,13 @@
 * ``"gbs"``: seen GT + unseen-class GBS proposals scoring ``>= pseudo_min_score``;
 * ``"pool"``: seen GT + the unseen-class pseudo labels of the final pool (``track``: the fused
   pool refined over scenes, or passed through unchanged with ``track.enabled = false``) scoring
-  ``>= pseudo_min_score``.
+  ``>= pseudo_min_score``;
+* ``"all_gt"``: the oracle (upper bound, not open-world): the GT of every class, unseen included
+  (:func:`labelfactory.label_policy.all_class_gt_reading_unseen`, ``>= min_gt_points``), no pseudo
+  labels; the ablation's last row, against which the others' AP_unseen is measured.
 
-Seen GT always comes from the frames (seen classes with ``>= min_gt_points`` LiDAR points), so
-the variants differ only in their unseen-class labels. Pseudo labels overlapping seen GT (BEV IoU
+Except for ``"all_gt"``, seen GT always comes from the frames (seen classes with
+``>= min_gt_points`` LiDAR points), so the variants differ only in their unseen-class labels. Pseudo labels overlapping seen GT (BEV IoU
 ``> max_seen_overlap``) are dropped; 1.0 keeps them all (the ablation's row (b) does, so that the
 GBS row gets no step of the fusion, whose seen-GT overlap removal this is; for ``"pool"`` fuse
 has applied it already). With ``model.hpd.enabled`` the teacher's heatmap proposals
@@ -38,7 +41,8 @@ from labelfactory.data.frame import Frame
 from labelfactory.data.sweep_choice import SweepChoice
 from labelfactory.errors import StageError
 from labelfactory.boxes import Boxes
-from labelfactory.label_policy import is_train_frame, pseudo_labels, seen_gt, tables_by_frame, training_targets
+from labelfactory.label_policy import (all_class_gt_reading_unseen, is_train_frame, pseudo_labels, seen_gt,
+                                       tables_by_frame, training_targets)
 from labelfactory.models import HeatmapProposals, InputSpec, StudentConfig, TrainConfig, make_sample
 from labelfactory.models.checkpoint import save_artifact
 from labelfactory.models.device import FitSection, gpu_resources
@@ -65,8 +69,9 @@ class StudentStageConfig(FitSection, SweepChoice):
     model: StudentConfig = StudentConfig()
     #: the training loop.
     train: StudentTrainConfig = StudentTrainConfig()
-    #: the unseen-class training labels: "seen_gt" (none), "gbs" (GBS proposals) or "pool" (the final pool: track).
-    labels: Literal["seen_gt", "gbs", "pool"] = "pool"
+    #: the unseen-class training labels: "seen_gt" (none), "gbs" (GBS proposals), "pool" (the final pool: track)
+    #: or "all_gt" (the oracle upper bound: unseen-class GT itself; reads unseen GT, not open-world).
+    labels: Literal["seen_gt", "gbs", "pool", "all_gt"] = "pool"
     #: unseen-class pseudo labels scoring below this are not trained on.
     pseudo_min_score: float = Field(default=0.2, ge=0.0, le=1.0)
     #: pseudo labels with a larger BEV IoU with seen GT are dropped (1.0 keeps them all).
@@ -101,7 +106,7 @@ def training_items(ctx: FitContext[StudentStageConfig], cfg: StudentStageConfig,
     for frame in frames:
         if (source and frame.frame_id not in candidates) or (hpd and frame.frame_id not in heatmaps):
             continue  # failed upstream (recorded in _failures.parquet)
-        gt = seen_gt(frame, split, cfg.min_gt_points)
+        gt = (all_class_gt_reading_unseen if cfg.labels == "all_gt" else seen_gt)(frame, split, cfg.min_gt_points)
         pseudo = Boxes.empty(classes=object)
         if source:
             pseudo = pseudo_labels(read_boxes(candidates[frame.frame_id], source="gbs"), split,

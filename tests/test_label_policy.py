@@ -6,7 +6,7 @@ import numpy as np
 
 from labelfactory.boxes import Boxes
 from labelfactory.classes import get_split
-from labelfactory.label_policy import pseudo_labels, seen_gt
+from labelfactory.label_policy import all_class_gt_reading_unseen, pseudo_labels, seen_gt
 from tests.stages.helpers import frame
 
 NOVEL4 = get_split("novel4")
@@ -24,6 +24,17 @@ def test_seen_gt_drops_unseen_classes_and_empty_boxes():
     gt = seen_gt(fr, NOVEL4, min_points=1)
     assert gt.ids.tolist() == ["g0"] and gt.classes.tolist() == ["car"]
     assert seen_gt(fr, NOVEL4, min_points=0).ids.tolist() == ["g0", "g2"]
+
+
+def test_the_oracle_gt_keeps_unseen_classes_and_still_drops_empty_boxes():
+    fr = frame([[10, 0, 0, 4, 2, 1.5, 0], [20, 0, 0, 7, 2.5, 3, 0], [30, 0, 0, 4, 2, 1.5, 0], [40, 0, 0, 7, 2.5, 3, 0]],
+               ["car", "truck", "car", "truck"])
+    fr.gt.num_points[2] = 0
+    assert "truck" in NOVEL4.unseen
+    gt = all_class_gt_reading_unseen(fr, NOVEL4, min_points=1)
+    assert gt.ids.tolist() == ["g0", "g1", "g3"] and gt.classes.tolist() == ["car", "truck", "truck"]
+    assert all_class_gt_reading_unseen(fr, NOVEL4, min_points=0).ids.tolist() == ["g0", "g1", "g2", "g3"]
+    assert seen_gt(fr, NOVEL4, min_points=0).ids.tolist() == ["g0", "g2"]  # the rule itself is unchanged
 
 
 def test_pseudo_labels_keep_confident_unseen_boxes_off_seen_gt():

@@ -1,12 +1,15 @@
 """``labelfactory experiment ablation``: which labels make the student see unseen classes?
 
-The same student (config ``student`` section, ``train`` and ``model``) is trained in five
+The same student (config ``student`` section, ``train`` and ``model``) is trained in six
 variants that differ only in their unseen-class supervision:
 
 (a) seen GT only, (b) seen GT + GBS pseudo labels, (c) seen GT + the fused pool (``track``
 passing its rows through), (d) (c) + HPD, (e) (d) on the tracked pool (the run's final pool:
-``track`` sizes, headings, velocities and gap boxes). Variants (c) and (d) recompute ``track``
-in their own directory with ``track.enabled = false`` (seconds: it passes rows through).
+``track`` sizes, headings, velocities and gap boxes), and the upper bound (o), the oracle: the
+GT of every class, unseen included (``student.labels = "all_gt"``, not open-world). Each row's
+``AP_unseen / AP_unseen(o)`` says how much of the oracle's unseen-class AP its labels reach.
+Variants (c) and (d) recompute ``track`` in their own directory with ``track.enabled = false``
+(seconds: it passes rows through).
 
 Layout: the base run (``run.dir``) computes every stage the student needs once (ingest, detect2d,
 gbs, match, teacher, refine, teacher_heatmaps, fuse). Each variant is its own run directory ``<run.dir>/ablation/<variant>/`` whose
@@ -15,7 +18,9 @@ relative to their stage directory, so the runner finds them fresh), and whose co
 in the variant's ``student`` keys; the runner then trains that student and runs ``predict``. A
 rerun reuses whatever is fresh. Each variant is scored with the devkit-exact nuScenes metric on
 the held-out scenes only (training never sees them); wall time and peak resident memory of each
-variant are measured.
+variant are measured. Each variant's summary carries mAP, NDS, AP_seen, AP_unseen, the
+mean velocity and attribute errors ``mAVE`` / ``mAAE`` (errors in m/s and 1 - accuracy, not x100)
+and ``AP_unseen_vs_oracle`` (None when the oracle did not run or its AP_unseen is 0 or NaN).
 """
 
 from __future__ import annotations
@@ -40,6 +45,10 @@ from labelfactory.store.run import RunStore
 VARIANT_STAGES: tuple[str, ...] = ("student", "predict")
 
 
+#: The name of the upper-bound variant, whose AP_unseen the others are divided by.
+ORACLE = "o_oracle"
+
+
 @dataclass(frozen=True)
 class Variant:
     """One row of the ablation: a directory ``name``, a table ``label`` and ``student`` overrides."""
@@ -49,7 +58,7 @@ class Variant:
     overrides: tuple[str, ...]
 
 
-#: The four rows. (b) takes the GBS boxes as lifted: no step of the fusion (in particular not
+#: The rows, the oracle last. (b) takes the GBS boxes as lifted: no step of the fusion (in particular not
 #: fuse's removal of unseen-class boxes lying on seen GT), so that (b) -> (c) measures the fusion.
 VARIANTS: tuple[Variant, ...] = (
     Variant("a_seen_gt", "(a) seen GT", ('student.labels="seen_gt"', "student.model.hpd.enabled=false")),
@@ -57,6 +66,7 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("c_pool", "(c) + fused pool", ('student.labels="pool"', "student.model.hpd.enabled=false", "track.enabled=false")),
     Variant("d_pool_hpd", "(d) + pool + HPD", ('student.labels="pool"', "student.model.hpd.enabled=true", "track.enabled=false")),
     Variant("e_track", "(e) + pool + HPD + track", ('student.labels="pool"', "student.model.hpd.enabled=true")),
+    Variant(ORACLE, "(o) oracle: all-class GT", ('student.labels="all_gt"', "student.model.hpd.enabled=false")),
 )
 #: Extra rows, run on request: (b') GBS boxes minus those on seen GT (fuse's overlap filter alone).
 EXTRA_VARIANTS: tuple[Variant, ...] = (
@@ -178,28 +188,48 @@ def _num(v: float) -> float | None:
     return None if v is None or not math.isfinite(v) else float(v)
 
 
+def oracle_ratios(results: list[VariantResult], split) -> dict[str, float | None]:
+    """``{variant name: AP_unseen / AP_unseen(oracle)}``; None for every row without a finite
+    positive oracle AP_unseen (the oracle not among ``results``, or it scored 0 / NaN)."""
+    oracle = next((r.metrics.ap_unseen(split) for r in results if r.variant.name == ORACLE), None)
+    ok = oracle is not None and math.isfinite(oracle) and oracle > 0
+    return {r.variant.name: _num(r.metrics.ap_unseen(split) / oracle) if ok else None for r in results}
+
+
 def _summary(config, results: list[VariantResult], frames: int, base_seconds: float, base_peak: float) -> dict:
     split = config.classes.split_obj()
+    ratios = oracle_ratios(results, split)
     return {
         "run": str(config.run.dir), "split": split.name, "unseen": list(split.unseen), "val_frames": frames,
         "base": {"seconds": round(base_seconds, 1), "peak_rss_mb": round(base_peak, 1)},
         "variants": [{
             "name": r.variant.name, "label": r.variant.label, "run_dir": str(r.run_dir),
             "mAP": _num(r.metrics.mean_ap), "NDS": _num(r.metrics.nd_score), "AP_seen": _num(r.metrics.ap_seen(split)),
-            "AP_unseen": _num(r.metrics.ap_unseen(split)), "per_class_AP": {c: _num(v) for c, v in r.metrics.mean_dist_aps.items()},
+            "AP_unseen": _num(r.metrics.ap_unseen(split)), "AP_unseen_vs_oracle": ratios[r.variant.name],
+            "mAVE": _num(r.metrics.tp_errors["vel_err"]), "mAAE": _num(r.metrics.tp_errors["attr_err"]),
+            "per_class_AP": {c: _num(v) for c, v in r.metrics.mean_dist_aps.items()},
             "seconds": round(r.seconds, 1), "peak_rss_mb": round(r.peak_rss_mb, 1),
             "train_frames": r.student_info.get("train_frames"), "unseen_targets": r.student_info.get("unseen_targets"),
         } for r in results],
     }
 
 
+def _fmt(value: float | None) -> str:
+    return "n/a" if _num(value) is None else f"{value:.3f}"
+
+
 def _markdown(config, results: list[VariantResult], table: str, frames: int, base_seconds: float, base_peak: float) -> str:
     split = config.classes.split_obj()
+    ratios = oracle_ratios(results, split)
     lines = [f"# Open-world ablation: {config.run.dir}", "",
              f"Split {split.name} (unseen: {', '.join(split.unseen)}); nuScenes metrics (devkit-exact) on {frames} "
              "held-out frames; values x100.", "", table, "",
-             "| variant | train frames | unseen targets | wall time (s) | peak RSS (MiB) |", "|---|---:|---:|---:|---:|"]
-    lines += [f"| {r.variant.label} | {r.student_info.get('train_frames')} | {r.student_info.get('unseen_targets')} | "
+             "mAVE (m/s) and mAAE (1 - attribute accuracy) are errors, not x100; AP_unseen / oracle is "
+             "AP_unseen over the oracle's (o), n/a without it.", "",
+             "| variant | mAVE | mAAE | AP_unseen / oracle | train frames | unseen targets | wall time (s) | peak RSS (MiB) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines += [f"| {r.variant.label} | {_fmt(r.metrics.tp_errors['vel_err'])} | {_fmt(r.metrics.tp_errors['attr_err'])} | "
+              f"{_fmt(ratios[r.variant.name])} | {r.student_info.get('train_frames')} | {r.student_info.get('unseen_targets')} | "
               f"{r.seconds:.0f} | {r.peak_rss_mb:.0f} |" for r in results]
     lines += ["", f"Shared stages (ingest ... fuse, teacher_heatmaps): {base_seconds:.0f} s, peak RSS {base_peak:.0f} MiB."]
     return "\n".join(lines) + "\n"

@@ -17,9 +17,9 @@ from __future__ import annotations
 import json
 import math
 import statistics
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Mapping
 
 from labelfactory.errors import ConfigError
 from labelfactory.experiments.ablation import Variant, run_ablation, shared_stages, variant_config
@@ -37,13 +37,15 @@ Rows = dict[str, dict[str, float | None]]
 class SeedReport:
     """A report run on each seed's run: ``targets(runner)`` are the stages it reads (brought up to
     date first), ``rows(config)`` its ``{row: {metric: value}}`` on that run; cells are shown times
-    ``scale`` with ``digits`` decimals."""
+    ``scale`` with ``digits`` decimals, except the metrics of ``formats`` (``{metric: (scale,
+    digits)}``, e.g. errors shown as they are next to percentages)."""
 
     targets: Callable[[Runner], list[str]]
     rows: Callable[[object], Rows]
     metrics: tuple[str, ...]
     scale: float = 1.0
     digits: int = 3
+    formats: Mapping[str, tuple[float, int]] = field(default_factory=dict)
 
 
 def _pool_rows(config) -> Rows:
@@ -62,7 +64,9 @@ def _ablation_rows(config) -> Rows:
 SEED_REPORTS: dict[str, SeedReport] = {
     "pool": SeedReport(lambda runner: [n for n in ("gbs", "refine", "fuse", "track") if n in runner.stages], _pool_rows,
                        ("AP", "AP@2m", "recall@2m", "precision@2m", "center_err", "scale_err", "yaw_err")),
-    "ablation": SeedReport(shared_stages, _ablation_rows, ("mAP", "NDS", "AP_seen", "AP_unseen"), scale=100.0, digits=1),
+    "ablation": SeedReport(shared_stages, _ablation_rows,
+                           ("mAP", "NDS", "AP_seen", "AP_unseen", "AP_unseen_vs_oracle", "mAVE", "mAAE"), scale=100.0, digits=1,
+                           formats={"AP_unseen_vs_oracle": (1.0, 2), "mAVE": (1.0, 3), "mAAE": (1.0, 3)}),
 }
 
 
@@ -164,16 +168,19 @@ def _finite(value) -> float | None:
     return float(value) if value is not None and math.isfinite(value) else None
 
 
-def spread_markdown(table: dict, metrics: tuple[str, ...], scale: float, digits: int) -> list[str]:
-    """The :func:`spread` table as Markdown rows, each cell ``mean ± sd`` times ``scale``."""
+def spread_markdown(table: dict, metrics: tuple[str, ...], scale: float, digits: int,
+                    formats: Mapping[str, tuple[float, int]] | None = None) -> list[str]:
+    """The :func:`spread` table as Markdown rows, each cell ``mean ± sd`` times ``scale`` with
+    ``digits`` decimals, or with the ``(scale, digits)`` of its metric in ``formats``."""
 
-    def cell(c: dict) -> str:
+    def cell(c: dict, metric: str) -> str:
         if c["mean"] is None:
             return "n/a"
-        return f"{c['mean'] * scale:.{digits}f} ± {c['sd'] * scale:.{digits}f}"
+        k, d = (formats or {}).get(metric, (scale, digits))
+        return f"{c['mean'] * k:.{d}f} ± {c['sd'] * k:.{d}f}"
 
     lines = ["| row | " + " | ".join(metrics) + " |", "|---|" + "---:|" * len(metrics)]
-    lines += ["| " + row + " | " + " | ".join(cell(cells[m]) for m in metrics) + " |" for row, cells in table.items()]
+    lines += ["| " + row + " | " + " | ".join(cell(cells[m], m) for m in metrics) + " |" for row, cells in table.items()]
     return lines
 
 
@@ -186,11 +193,11 @@ def run_seeds(config, report: str, seeds: list[int], out_dir: Path | None = None
     configs = seed_configs(config, seeds, spec.targets(Runner(config, console=console)), console)
     per_seed = {s: spec.rows(cfg) for s, cfg in configs.items()}
     table = spread(per_seed, spec.metrics)
-    scaled = "" if spec.scale == 1 else f" x{spec.scale:g}"
+    scaled = "" if spec.scale == 1 else f" x{spec.scale:g}" + (f" (not {', '.join(spec.formats)})" if spec.formats else "")
     md = "\n".join([f"# {report} over seeds {', '.join(map(str, seeds))}: {config.run.dir}", "",
                     f"Mean ± sample standard deviation over {len(seeds)} seeds of {', '.join(SEED_KEYS)}{scaled}; "
                     "each seed's run: " + ", ".join(f"{s}: {configs[s].run.dir}" for s in seeds) + ".", "",
-                    *spread_markdown(table, spec.metrics, spec.scale, spec.digits)]) + "\n"
+                    *spread_markdown(table, spec.metrics, spec.scale, spec.digits, spec.formats)]) + "\n"
     summary = {"report": report, "run": str(config.run.dir), "seeds": seeds, "seed_keys": list(SEED_KEYS),
                "runs": {str(s): str(c.run.dir) for s, c in configs.items()}, "rows": table}
     out_dir = Path(out_dir or RunStore(Path(config.run.dir)).reports_dir("seeds"))

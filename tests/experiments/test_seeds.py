@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from labelfactory.config import load_config
-from labelfactory.experiments.seeds import SEED_KEYS, learned_stages, run_seeds, spread, spread_markdown
+from labelfactory.experiments.seeds import SEED_KEYS, SEED_REPORTS, learned_stages, run_seeds, spread, spread_markdown
 from labelfactory.runtime.runner import Runner
 from labelfactory.store.run import RunStore
 from tests.learning.conftest import tiny_overrides
@@ -23,6 +23,14 @@ def test_spread_is_the_mean_and_sample_sd_over_the_seeds_with_a_value():
     assert table["a"]["AP"]["values"] == {"0": 0.1, "1": 0.3, "2": 0.2} and table["a"]["AP"]["n"] == 3
     assert table["a"]["err"] == {"mean": 2.0, "sd": 0.0, "n": 1, "values": {"0": None, "1": 2.0, "2": None}}
     assert spread_markdown(table, ("AP", "err"), 100.0, 1)[2] == "| a | 20.0 ± 10.0 | 200.0 ± 0.0 |"
+    assert spread_markdown(table, ("AP", "err"), 100.0, 1, {"err": (1.0, 3)})[2] == "| a | 20.0 ± 10.0 | 2.000 ± 0.000 |"
+
+
+def test_the_ablation_spreads_its_errors_unscaled():
+    spec = SEED_REPORTS["ablation"]
+    assert {"mAVE", "mAAE", "AP_unseen_vs_oracle"} <= set(spec.metrics) and spec.scale == 100.0
+    table = spread({0: {"r": {"mAP": 0.25, "mAVE": 0.8}}, 1: {"r": {"mAP": 0.35, "mAVE": 0.6}}}, ("mAP", "mAVE"))
+    assert spread_markdown(table, ("mAP", "mAVE"), spec.scale, spec.digits, spec.formats)[2] == "| r | 30.0 ± 7.1 | 0.700 ± 0.141 |"
 
 
 def test_learned_stages_are_the_fit_stages_and_their_downstream(make_config):
@@ -59,7 +67,8 @@ def test_ablation_over_two_seeds_gives_every_variant_a_spread(make_config, tmp_p
     result = run_seeds(cfg, "ablation", [3, 4])  # neither is the run's own seed (0): two nested runs
     assert sorted(result.runs.values()) == [tmp_path / "run" / "seeds" / f"seed-{s}" for s in (3, 4)]
     rows = result.summary["rows"]
-    assert list(rows) == ["(a) seen GT", "(b) + GBS", "(c) + fused pool", "(d) + pool + HPD", "(e) + pool + HPD + track"]
+    assert list(rows) == ["(a) seen GT", "(b) + GBS", "(c) + fused pool", "(d) + pool + HPD", "(e) + pool + HPD + track",
+                          "(o) oracle: all-class GT"]
     for seed, run in result.runs.items():  # each seed's variants trained with that seed
         own = json.loads((RunStore(run).reports_dir("ablation") / "ablation.json").read_text())
         assert [v["mAP"] for v in own["variants"]] == [rows[label]["mAP"]["values"][str(seed)] for label in rows]
@@ -67,3 +76,6 @@ def test_ablation_over_two_seeds_gives_every_variant_a_spread(make_config, tmp_p
         seeds = (variant.teacher.seed, variant.teacher.train.seed, variant.student.seed, variant.student.train.seed)
         assert seeds == (seed,) * 4
     assert "x100" in result.markdown and "| (d) + pool + HPD | " in result.markdown
+    assert "| row | mAP | NDS | AP_seen | AP_unseen | AP_unseen_vs_oracle | mAVE | mAAE |" in result.markdown
+    for label in rows:  # the errors are measured (finite) and shown unscaled
+        assert all(rows[label][m]["n"] == 2 and 0 <= rows[label][m]["mean"] for m in ("mAVE", "mAAE")), label

@@ -6,6 +6,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 import pyarrow.compute as pc
 
 from labelfactory.eval.run import eval_stage
@@ -106,9 +107,9 @@ def test_ablation_shares_upstream_and_trains_each_variant(chain_run, tmp_path):
     link_run(run_dir, base, shared)
     cfg = cfg.model_copy(deep=True)
     cfg.run.dir = str(base)
-    variants = (VARIANTS[0], VARIANTS[3])
+    variants = (VARIANTS[0], VARIANTS[3], VARIANTS[-1])
     result = run_ablation(cfg, variants)
-    assert [r.variant.name for r in result.results] == ["a_seen_gt", "d_pool_hpd"]
+    assert [r.variant.name for r in result.results] == ["a_seen_gt", "d_pool_hpd", "o_oracle"]
     for r in result.results:
         assert (r.run_dir / "predict").is_dir() and r.seconds > 0 and r.peak_rss_mb > 0
         # shared stages are hard links of the base run, not recomputed
@@ -118,5 +119,16 @@ def test_ablation_shares_upstream_and_trains_each_variant(chain_run, tmp_path):
     assert info[0]["labels"] == "seen_gt" and info[0]["unseen_targets"] == 0
     assert info[1]["labels"] == "pool" and info[1]["hpd"] is True
     summary = json.loads(result.paths["json"].read_text())
-    assert [v["name"] for v in summary["variants"]] == ["a_seen_gt", "d_pool_hpd"]
+    assert [v["name"] for v in summary["variants"]] == ["a_seen_gt", "d_pool_hpd", "o_oracle"]
     assert "(a) seen GT" in result.markdown and VAL_SCENE
+    # the oracle trains on the unseen GT (the others do not); every row's AP_unseen over the oracle's
+    assert info[2]["labels"] == "all_gt" and info[2]["unseen_targets"] > 0 and info[2]["hpd"] is False
+    split = cfg.classes.split_obj()
+    oracle = result.results[2].metrics.ap_unseen(split)
+    for r, v in zip(result.results, summary["variants"]):
+        errors = [r.metrics.tp_errors[m] for m in ("vel_err", "attr_err")]
+        assert [v["mAVE"], v["mAAE"]] == [None if math.isnan(e) else e for e in errors], v["name"]
+        want = r.metrics.ap_unseen(split) / oracle if oracle > 0 else None
+        assert v["AP_unseen_vs_oracle"] == (None if want is None else pytest.approx(want)), v["name"]
+    assert "| variant | mAVE | mAAE | AP_unseen / oracle |" in result.markdown
+    assert "| (o) oracle: all-class GT | " in result.markdown

@@ -53,6 +53,27 @@ def test_label_variants_differ_only_in_unseen_targets(chain_run, tmp_path):
     assert {(f, c, b[0]) for f, c, b in _unseen(pool, split)} <= pool_keys
 
 
+def _unseen_gt(frames, split, min_points: int) -> list:
+    return [(f.frame_id, str(c), tuple(np.round(b, 3))) for f in frames for c, b, n in zip(f.gt.classes, f.gt.boxes, f.gt.num_points)
+            if c in split.unseen and n >= min_points]
+
+
+def test_only_the_oracle_trains_on_unseen_gt(chain_run, tmp_path):
+    """labels = "all_gt": every training frame's unseen GT (>= min_gt_points) and the same seen GT;
+    no other variant has an unseen target equal to a GT box."""
+    cfg, run_dir = chain_run
+    split = cfg.classes.split_obj()
+    oracle, _, _ = _items(cfg, run_dir, tmp_path, "all_gt")
+    seen, _, _ = _items(cfg, run_dir, tmp_path, "seen_gt")
+    want = _unseen_gt([it.frame for it in oracle], split, cfg.student.min_gt_points)
+    assert want and sorted(_unseen(oracle, split)) == sorted(want)
+    for a, b in zip(seen, oracle):
+        np.testing.assert_array_equal(a.boxes, b.boxes[[i for i, c in enumerate(b.classes) if c in split.seen]])
+    for labels in ("seen_gt", "gbs", "pool"):
+        items, _, _ = _items(cfg, run_dir, tmp_path, labels)
+        assert not set(_unseen(items, split)) & set(want), labels
+
+
 def test_pool_targets_carry_the_track_velocities(chain_run, tmp_path):
     """The pseudo labels' velocities (the track stage's) reach the training targets; seen GT keeps its own."""
     cfg, run_dir = chain_run
@@ -93,7 +114,7 @@ def test_hpd_reads_the_teachers_heatmap_proposals(chain_run, tmp_path):
     assert all(it.teacher is None for it in _items(cfg, run_dir, tmp_path, "gbs")[0])
 
 
-@pytest.mark.parametrize("labels,hpd", [("seen_gt", False), ("pool", True)])
+@pytest.mark.parametrize("labels,hpd", [("seen_gt", False), ("pool", True), ("all_gt", False)])
 def test_student_trains_and_saves(chain_run, tmp_path, labels, hpd):
     cfg, run_dir = chain_run
     cfg = cfg.model_copy(deep=True)
@@ -104,6 +125,9 @@ def test_student_trains_and_saves(chain_run, tmp_path, labels, hpd):
     info = json.loads((ctx.out_dir / "model.json").read_text())
     assert info["labels"] == labels and info["hpd"] is hpd and info["steps"] == cfg.student.train.steps
     assert (info["unseen_targets"] == 0) == (labels == "seen_gt")
+    if labels == "all_gt":  # the oracle: exactly the training frames' unseen GT
+        frames = [it.frame for it in student_stage.training_items(ctx, cfg.student, hpd)]
+        assert info["unseen_targets"] == len(_unseen_gt(frames, cfg.classes.split_obj(), cfg.student.min_gt_points))
     if hpd:
         assert any("hpd" in block for block in info["history"]["blocks"])
     model = load_model(ctx.out_dir / "model.pt")
