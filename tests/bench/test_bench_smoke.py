@@ -31,7 +31,21 @@ def check_scale(stdout: str) -> None:
     assert rows == [n for n, s in all_stages().items() if s.kind != "fit"]
 
 
-SMOKE_CHECKS = {"scale.py": check_scale}
+def check_map_profile(stdout: str) -> None:
+    """bench/map_profile.py: one section per source and map stage, in DAG order, each with a
+    non-empty self-time and cumulative-time table (share column filled)."""
+    from labelfactory.stages import all_stages
+
+    sections = stdout.split("\n### ")[1:]
+    names = [s.split(":", 1)[0] for s in sections]
+    assert names == [n for n, s in all_stages().items() if s.kind in ("source", "map")]
+    for name, section in zip(names, sections):
+        for title in ("by self time:", "by cumulative time:"):
+            table = section.split(title, 1)[1].strip().split("\n\n", 1)[0].splitlines()
+            assert len(table) > 2 and all(row.rstrip().endswith("% |") for row in table[2:]), f"{name}: {title} {table}"
+
+
+SMOKE_CHECKS = {"scale.py": check_scale, "map_profile.py": check_map_profile}
 
 
 def test_there_are_bench_scripts():
