@@ -272,19 +272,34 @@ def check_run_coverage(index: DetectionIndex, run_frames: list[str], min_fractio
 
 def _run_frames(config) -> list[str] | None:
     """The run's frame ids as its source stage (ingest) recorded them, in shard order (the frame
-    lists of its manifest records under ``config.run.dir``), or None outside a run (a ``config``
-    without a ``run`` section, or a run whose source stage has recorded nothing). The dataset
-    adapter is never built here: on a worker that would read the dataset's index (a nuscenes-info
-    ``.pkl``) once more."""
+    lists of its finished shards' manifest records under ``config.run.dir``, which a worker gets as
+    the driver resolved it), or None outside a run (a ``config`` without a ``run`` section, or a run
+    whose source stage has recorded nothing). The dataset adapter is never built here: on a worker
+    that would read the dataset's index (a nuscenes-info ``.pkl``) once more. Cached per process by
+    the run directory and the source stage's manifest folder's modification time."""
     run = getattr(config, "run", None)
     if run is None or not str(getattr(run, "dir", "")):
         return None
     from labelfactory.stages import all_stages
+    from labelfactory.store.manifest import MANIFEST_DIR
     from labelfactory.store.run import RunStore
 
     source = next((name for name, st in all_stages().items() if st.kind == "source"), None)
-    frames = RunStore(run.dir).recorded_frames(source) if source is not None else []
-    return frames or None
+    if source is None:
+        return None
+    store = RunStore(run.dir)
+    try:
+        stamp = (store.stage_dir(source) / MANIFEST_DIR).stat().st_mtime_ns
+    except OSError:
+        return None
+    return list(_recorded_frames(str(store.root), source, stamp)) or None
+
+
+@lru_cache(maxsize=8)
+def _recorded_frames(root: str, source: str, stamp: int) -> tuple[str, ...]:
+    from labelfactory.store.run import RunStore
+
+    return tuple(RunStore(root).recorded_frames(source))
 
 
 def _build(section, classes: tuple[str, ...], config) -> FileDetector:

@@ -193,6 +193,7 @@ def execute_shard(task: ShardTask) -> dict:
 
     t0 = time.time()
     cfg = config_from_dict(task.config)
+    cfg = cfg.model_copy(update={"run": cfg.run.model_copy(update={"dir": task.run_dir})})  # as the driver resolved it
     stages = all_stages()
     stage = stages[task.stage]
     source = next(n for n, s in stages.items() if s.kind == "source")

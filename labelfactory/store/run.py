@@ -204,9 +204,11 @@ class RunStore:
         return read_records(self.stage_dir(stage))
 
     def recorded_frames(self, stage: str) -> list[str]:
-        """Frame ids of ``stage``'s recorded shards in shard order, from the records' frame lists
-        (no shard is opened); empty when nothing is recorded."""
-        return [f for _, rec in sorted(self.records(stage).items()) for f in rec.frames]
+        """Frame ids of ``stage``'s finished shards (recorded and renamed into place) in shard order,
+        each once, from the records' frame lists (no shard is opened); empty when none is."""
+        d = self.stage_dir(stage)
+        frames = (f for _, rec in sorted(self.records(stage).items()) if (d / rec.file).is_file() for f in rec.frames)
+        return list(dict.fromkeys(frames))
 
     def finished_shards(self, stage: str) -> int:
         """Shards of ``stage`` recorded and renamed into place (a kill between a shard's record and

@@ -4,8 +4,8 @@ The ``dataset`` backend's 2D boxes (the info's ``cam_instances``) come from the 
 of each task's frames; the ``file`` backend's coverage check takes the run's frames from ingest's
 records. Shown as in :mod:`tests.distributed.test_info_read_once`: the ``.pkl`` is taken away once
 the driver has planned, and the run, serial and on the loopback cluster, still gives the rows of
-a run that kept it; a detections file covering too few frames is still refused (before, a worker
-that could not list the frames skipped the check and the run exited cleanly).
+a run that kept it; a detections file covering too few frames is still refused, also by workers
+started in another directory than the driver's.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def _where(request, cluster_name: str) -> str:
 
 @pytest.mark.parametrize("where", ["serial", "cluster"])
 def test_dataset_backend_workers_do_not_read_the_info(where, request, kept, tmp_path):
-    """Before, each task's setup built the adapter from the config: with the ``.pkl`` gone, detect2d failed."""
+    """Each task's setup gets the driver's adapter: with the ``.pkl`` gone, detect2d still gives the same rows."""
     got = _detect2d(tmp_path / "run", info_dataset(tmp_path / "data"), DATASET, True, _where(request, where))
     assert tables_equal(got, kept["dataset"])
 
@@ -82,8 +82,7 @@ def test_file_backend_workers_do_not_read_the_info(where, request, kept, tmp_pat
 
 @pytest.mark.parametrize("where", ["serial", "cluster"])
 def test_file_backend_coverage_is_checked_without_the_info(where, request, kept, tmp_path):
-    """One of the 4 frames is under the default 50 %: refused though no worker can read the ``.pkl``
-    (before, the worker's listing of the frames failed, the check was skipped and the run exited cleanly)."""
+    """One of the 4 frames is under the default 50 %: refused though no worker can read the ``.pkl``."""
     t = pq.read_table(kept["dets"])
     first = t["frame_id"][0].as_py()
     one = tmp_path / "one.parquet"
@@ -91,6 +90,35 @@ def test_file_backend_coverage_is_checked_without_the_info(where, request, kept,
     with pytest.raises(StageError) as err:
         _detect2d(tmp_path / "run", info_dataset(tmp_path / "data"), _file(one), True, _where(request, where))
     assert f"matches 1 of the run's {FRAMES} frames ({first})" in err.value.message
+
+
+def test_file_backend_coverage_is_checked_on_workers_in_another_directory(request, kept, tmp_path, monkeypatch):
+    """A relative ``run.dir`` means the driver's directory: the workers (started elsewhere) check the
+    detections against the run's recorded frames as the driver resolved the run directory."""
+    t = pq.read_table(kept["dets"])
+    one = tmp_path / "one.parquet"
+    pq.write_table(t.filter(pc.equal(t["frame_id"], t["frame_id"][0].as_py())), one)
+    data = info_dataset(tmp_path / "data")
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(StageError, match=f"matches 1 of the run's {FRAMES} frames"):
+        _detect2d(Path("relative-run"), data, _file(one), True, _where(request, "cluster"))
+
+
+def test_recorded_frames_are_those_of_finished_shards_once(tmp_path):
+    from labelfactory.store.manifest import ShardKey, ShardRecord, write_record
+    from labelfactory.store.run import RunStore
+
+    store = RunStore(tmp_path)
+    d = store.stage_dir("ingest")
+    d.mkdir(parents=True)
+    key = ShardKey(stage_version="1", config_hash="c", inputs={})
+    for shard, frames, exists in (("00000", ["a", "b"], True), ("00001", ["b", "c"], True), ("00002", ["d"], False)):
+        rec = ShardRecord(stage="ingest", shard=shard, key=key, frames=frames, rows=len(frames),
+                          file=f"part-{shard}.parquet", sha256="")
+        write_record(d, rec)
+        if exists:
+            (d / rec.file).write_bytes(b"")
+    assert store.recorded_frames("ingest") == ["a", "b", "c"]  # 00002's file never landed
 
 
 def test_only_a_backend_that_reads_the_adapter_ships_it():
