@@ -58,6 +58,8 @@ class StepClock:
     def steady(self) -> tuple[int, float, float]:
         """(steps after the first, wall seconds and CPU seconds of the calling process they took)."""
         rows = [[float(v) for v in line.split()[1:]] for line in self.path.read_text().splitlines()]
+        if len(rows) < 2:
+            raise SystemExit(f"{self.path}: {len(rows)} step(s) logged; a steady rate needs two: raise --steps")
         return len(rows) - 1, rows[-1][0] - rows[0][0], rows[-1][1] - rows[0][1]
 
 
@@ -76,7 +78,7 @@ def timed_run(items, cfg, spec, batch: int, steps: int, ranks: int, tmp: Path, r
     batches = FrameBatches(items, functools.partial(build, spec=spec), batch, seed=0)
     loop = rank_schedule(TrainConfig(steps=steps, warmup_steps=1, lr=1e-3), ranks)
     clock = StepClock(tmp / f"clock-{ranks}-{run}.txt")
-    samples = steps * batches.per_batch
+    samples = loop.steps * ranks * batches.per_batch  # every rank trains loop.steps batches
     model = build_model(cfg, 0)
     t0, c0 = time.perf_counter(), _cpu_seconds()
     train(model, batches, loop, ranks=ranks, on_step=clock)

@@ -213,12 +213,12 @@ def _rank_failure(exc: Exception, scratch: Path, world: int, name: str) -> Label
     if isinstance(exc, mp.ProcessExitedException):
         how = f"signal {exc.signal_name}" if exc.signal_name else f"exit code {exc.exit_code}"
         return StageError(f"the rank died ({how}); the other ranks were stopped", where=where,
-                          fix="a rank killed by the system is often out of memory: lower frames_per_batch or ranks; "
+                          fix=f"a rank killed by the system is often out of memory: lower {name}.frames_per_batch or {name}.ranks; "
                               "rerun to resume from the last checkpoint")
     log.warning("%s failed:%s", where, exc)  # the rank's traceback
     lines = [ln for ln in str(exc).strip().splitlines() if ln.strip()]
     return StageError(f"the rank failed: {lines[-1] if lines else exc}; the other ranks were stopped", where=where,
-                      fix="the rank's traceback is in the log; rerun with ranks = 1 to debug it in one process")
+                      fix=f"the rank's traceback is in the log; rerun with {name}.ranks = 1 to debug it in one process")
 
 
 def run_ranks(loop: Callable, model: torch.nn.Module, batches: Any, cfg: TrainConfig, *, ranks: int,

@@ -33,7 +33,7 @@ from labelfactory.models.batch import Batch
 from labelfactory.models.checkpoint import Model, build_model, checkpoint_path, load_latest_checkpoint, save_checkpoint
 from labelfactory.models.config import TrainConfig
 from labelfactory.models.device import Precision, autocast
-from labelfactory.models.distributed import RankGroup, check_ranks, rank_schedule, run_ranks
+from labelfactory.models.distributed import RankGroup, rank_schedule, run_ranks
 from labelfactory.models.history import HistoryLog
 from labelfactory.models.loader import step_batches
 from labelfactory.models.schedule import FrameBatches, training_schedule
@@ -163,7 +163,7 @@ def train(
                    loader_workers=loader_workers)
     if ranks == 1:
         return _train_loop(model, batches, cfg, device=device, **options)
-    out, digests = run_ranks(_train_loop, model, batches, cfg, ranks=check_ranks(ranks, device), device=device, **options)
+    out, digests = run_ranks(_train_loop, model, batches, cfg, ranks=ranks, device=device, **options)
     return TrainResult(**out, rank_digests=tuple(digests))
 
 

@@ -39,6 +39,11 @@ class StageProgress:
         else:
             yield _Bar(None, None, name, self.console, total, done)
 
+    def note(self, text: str) -> None:
+        """A one-line ``warning:`` (unless quiet)."""
+        if not self.quiet:
+            self.console.print(f"warning: {text}", highlight=False, markup=False)
+
     def summary(self, result) -> None:
         if self.quiet:
             return

@@ -204,6 +204,11 @@ class Runner:
                 if isinstance(out, BaseException):
                     raise out
             return
+        if resources and executor.concurrent and any(v > 1 for v in resources.values()):
+            need = ", ".join(f"{k}={v}" for k, v in resources.items())
+            self.progress.note(f"{stage.name}: no dask worker advertises {need}, so it trains in this process "
+                               f"(with {stage.name}.ranks = R one worker runs every rank: start it with "
+                               f"--resources GPU=R and DASK_DISTRIBUTED__WORKER__DAEMON=False)")
         execute_fit(self.store, self.stages, stage, self.config, plan.key)
 
     def close(self) -> None:

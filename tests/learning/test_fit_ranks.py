@@ -68,3 +68,40 @@ def test_the_teacher_trains_over_two_ranks_with_loader_workers_of_their_own(lear
     assert info["ranks"] == 2 and info["steps"] == 2 and info["history"]["steps"] == 2
     assert (ctx.work_dir / "ckpt-00000002.pt").exists()
     assert load_model(ctx.out_dir / "model.pt").kind == "teacher"
+
+
+class _Cluster:
+    """A concurrent executor whose workers advertise no resources."""
+
+    concurrent = True
+
+    def can_place(self, resources: dict) -> bool:
+        return False
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("resources, warned", [({"GPU": 2}, True), ({"GPU": 1}, False), ({}, False)])
+def test_a_multi_rank_fit_no_worker_can_take_trains_here_and_says_so(resources, warned, tmp_path, monkeypatch):
+    import io
+    from types import SimpleNamespace
+
+    from rich.console import Console
+
+    import labelfactory.runtime.fit as fit
+    from labelfactory.config import load_config
+    from labelfactory.runtime.runner import Runner
+
+    trained = []
+    monkeypatch.setattr(fit, "execute_fit", lambda *args: trained.append(args))
+    out = io.StringIO()
+    runner = Runner(load_config(None, [f'run.dir="{tmp_path / "run"}"']), executor=_Cluster(),
+                    console=Console(file=out, width=400))
+    stage = SimpleNamespace(name="teacher", resources_of=lambda section: resources)
+    runner._run_fit(stage, SimpleNamespace(key=None))
+    assert len(trained) == 1  # in this process
+    text = out.getvalue()
+    assert ("warning: teacher: no dask worker advertises GPU=2" in text) == warned
+    if warned:
+        assert "teacher.ranks" in text and "DASK_DISTRIBUTED__WORKER__DAEMON=False" in text
