@@ -30,6 +30,7 @@ that allows them.
 from __future__ import annotations
 
 import functools
+import gc
 import hashlib
 import logging
 import math
@@ -196,11 +197,13 @@ def _rank_main(rank: int, blob: bytes, scratch: str) -> None:
             state = {k: v.detach().cpu() for k, v in job.model.state_dict().items()}
             torch.save({"state": state, "steps": result.steps, "resumed_from": result.resumed_from,
                         "history": result.history, "digests": digests}, scratch_dir / _RESULT)
+        dist.barrier()  # no rank leaves while another still talks to it
     except LabelFactoryError as exc:
         _error_path(scratch_dir, rank).write_bytes(pickle.dumps(exc))
         raise
     finally:
         if dist.is_initialized():
+            gc.collect()  # DDP's reducer sits in reference cycles: free it while its process group lives
             dist.destroy_process_group()
 
 
