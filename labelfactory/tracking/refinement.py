@@ -14,6 +14,13 @@
   the object's length: the centre of a parked object's boxes drifts as different parts of it come
   into view, by a fraction of its length (a short track of a fast long vehicle travels less than
   its length).
+* **Two boxes**: a track of two boxes has one centre difference, which cannot tell one moving
+  object from two objects the association gate joined (e.g. a confident box and a weak one 20 m
+  away a second later). Such a track moves only when its travel runs along the axis of each of
+  its elongated boxes (within ``axis_tolerance``, modulo pi; a vehicle drives along its axis, and
+  a box whose length is below ``elongated`` times its width has no axis to check). Otherwise its
+  motion is undetermined: :func:`fit_track` returns None and the track keeps its boxes, without a
+  velocity.
 * **Moving track**: the centres off the line through their neighbours (:func:`off_track`: a
   duplicate box or a neighbour's box that joined the track) are left out and the rest smoothed
   again (:func:`robust_smooth`); centre = smoothed centre; heading = direction of the smoothed
@@ -70,6 +77,10 @@ class RefinementConfig(Section):
     outlier_sigma: float = Field(default=3.0, ge=0.0)
     #: seconds either side of a box whose other boxes' straight line it is checked against.
     outlier_window_s: float = Field(default=1.5, gt=0.0)
+    #: a two-box track moves only if its travel is within this angle of each elongated box's axis, rad.
+    axis_tolerance: float = Field(default=float(np.pi / 4), gt=0.0, le=float(np.pi / 2))
+    #: a box is elongated (has an axis to check) when its length is at least this times its width.
+    elongated: float = Field(default=1.5, ge=1.0)
 
 
 @dataclass(frozen=True)
@@ -225,11 +236,22 @@ def footprint_from_returns(frames_xy: list[np.ndarray], length: float, width: fl
     return float(out[0]), float(out[1])
 
 
+def travels_along_axes(boxes: np.ndarray, cfg: RefinementConfig) -> bool:
+    """Whether the travel from the first to the last of ``boxes`` (n, 7) runs within
+    ``axis_tolerance`` of the axis (modulo pi) of every box with ``l >= elongated * w``."""
+    d = boxes[-1, :2] - boxes[0, :2]
+    travel = np.arctan2(d[1], d[0])
+    axis = boxes[boxes[:, 3] >= cfg.elongated * boxes[:, 4], 6]
+    off = np.abs(normalize_yaw(2.0 * (travel - axis))) / 2.0  # angle to the axis, in [0, pi/2]
+    return bool(np.all(off <= cfg.axis_tolerance))
+
+
 def fit_track(times: np.ndarray, frames: np.ndarray, boxes: np.ndarray, weights: np.ndarray, model: MotionModel,
-              cfg: RefinementConfig, scores: np.ndarray | None = None) -> TrackFit:
+              cfg: RefinementConfig, scores: np.ndarray | None = None) -> TrackFit | None:
     """Refine one track observed at ``frames`` (n,) increasing frame indices into ``times`` (F,) s,
     with global ``boxes`` (n, 7), ``weights`` (n,) > 0 and detector ``scores`` (n,) (see the module
-    doc; without scores every centre has the same noise)."""
+    doc; without scores every centre has the same noise). None: a two-box track whose motion is
+    undetermined (its travel crosses its boxes' axes)."""
     span = np.arange(frames[0], frames[-1] + 1)
     slot = {int(k): i for i, k in enumerate(frames)}
     centres = [boxes[slot[int(k)], :2] if int(k) in slot else None for k in span]
@@ -243,6 +265,8 @@ def fit_track(times: np.ndarray, frames: np.ndarray, boxes: np.ndarray, weights:
     heading = motion_heading(states[:, 2:], cfg.speed_threshold)
     moving = (duration > 0 and travel / duration > cfg.speed_threshold and travel > cfg.static_drift * size[0]
               and heading is not None)
+    if moving and len(frames) == 2 and not travels_along_axes(boxes, cfg):
+        return None
     if moving:  # the trajectory and velocity without the boxes off its line
         states = robust_smooth(model, times[span], centres, noise, cfg)
         heading = motion_heading(states[:, 2:], cfg.speed_threshold)

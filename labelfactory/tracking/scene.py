@@ -6,8 +6,9 @@ and returns the refined rows plus the boxes the tracks add, each with ``track_id
 ``changed`` (the fields the track changed: ``size``, ``yaw``, ``center``, ``velocity``,
 ``score``, ``class``, or ``added`` for a new box). Boxes are associated and refined in the global
 frame (:mod:`labelfactory.tracking.world`) and written back in the LiDAR frame of their frame.
-A track too short to fit keeps its box but takes the size its returns show (one size per rigid
-object, of one observation).
+A track too short to fit, or of two boxes whose motion is undetermined
+(:func:`~labelfactory.tracking.refinement.fit_track`), keeps its boxes but takes the size their
+returns show (one size per rigid object, of one observation).
 """
 
 from __future__ import annotations
@@ -108,12 +109,12 @@ def track_scene(frames: SceneFrames, pseudo: Boxes, others: Boxes, scene_id: str
                 if abs(scores[r] - score) > _EPS["score"]:
                     scores[r] = score
                     changed[r].append("score")
-        if len(rows) < max(assoc.confirm_hits, 2):
+        fit = (fit_track(frames.times, frame_of[rows], boxes_g[rows], weights[rows], model, refine, pseudo.scores[rows])
+               if len(rows) >= max(assoc.confirm_hits, 2) else None)
+        if fit is None:  # too short to fit, or two boxes of undetermined motion: kept as observed
             _refit_single_size(rows, frame_of, frames, boxes_g, boxes, points, recall.ground_clearance, refine,
                                changed)
             continue
-        fit = fit_track(frames.times, frame_of[rows], boxes_g[rows], weights[rows], model, refine,
-                        pseudo.scores[rows])
         stats.moving += int(fit.moving)
         _refit_size(fit, rows, frame_of, frames, points, recall.ground_clearance, refine)
         _apply(fit, rows, frame_of, frames, boxes, velocity, changed)

@@ -89,6 +89,35 @@ def test_a_short_track_of_a_long_fast_vehicle_moves():
     assert not fit_track(times, np.arange(2), parked, np.ones(2), MotionModel(), RefinementConfig()).moving
 
 
+def test_two_boxes_whose_travel_crosses_their_axes_have_no_motion():
+    """A truck box and a weak box 20 m away a second later, across its axis (the gate joined two
+    objects): the track neither moves nor gets a velocity; the same travel along the axes moves."""
+    times = np.array([0.0, 1.0])
+    across = np.array([[0.0, 0.0, 1.5, 7.2, 2.5, 3.0, 0.0], [4.0, -19.6, 1.5, 7.2, 2.5, 3.0, 0.1]])
+    cfg = RefinementConfig()
+    assert fit_track(times, np.arange(2), across, np.ones(2), MotionModel(), cfg) is None
+    along = across.copy()
+    along[:, 6] = np.arctan2(-19.6, 4.0) + np.array([0.2, np.pi - 0.3])  # either way round, within 45 degrees
+    fit = fit_track(times, np.arange(2), along, np.ones(2), MotionModel(), cfg)
+    assert fit is not None and fit.moving
+    square = across.copy()
+    square[:, 3] = square[:, 4] = 0.5  # no axis (a cone's footprint): nothing to check
+    assert fit_track(times, np.arange(2), square, np.ones(2), MotionModel(), cfg) is not None
+    three = np.r_[across[:1], [[2.0, -9.8, 1.5, 7.2, 2.5, 3.0, 0.0]], across[1:]]
+    assert fit_track(np.array([0.0, 0.5, 1.0]), np.arange(3), three, np.ones(3), MotionModel(), cfg) is not None
+
+    pts = np.zeros((0, 4), dtype=np.float32)
+    frames = SceneFrames(["f0", "f1"], times, ego_poses(2), lambda k: pts)
+    pair = Boxes(across, ids=object_array(["a", "b"]), frame_ids=object_array(["f0", "f1"]),
+                 classes=object_array(["truck", "truck"]), scores=np.array([0.4, 0.35]),
+                 sources=object_array(["local", "local"]), parents=object_array([["p0"], ["p1"]]),
+                 velocity=np.full((2, 2), np.nan))
+    out, stats = track_scene(frames, pair, no_gt(), "s", AssociationConfig(max_speed=25.0), cfg, RecallConfig())
+    assert len(set(out.track_ids)) == 1 and stats.moving == 0
+    np.testing.assert_allclose(out.boxes[:, [0, 1, 6]], across[:, [0, 1, 6]])
+    assert np.isnan(out.velocity).all(), "no velocity from an undetermined pair"
+
+
 def _side(length: float, width: float, n: int, rng) -> np.ndarray:
     """Returns (n, 2) on the near side face and rear face of an object (box-local BEV)."""
     along = np.c_[rng.uniform(-length / 2, length / 2, n), np.full(n, -width / 2)]
