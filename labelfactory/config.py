@@ -131,6 +131,20 @@ class HoldoutSection(Section):
         digest = hashlib.sha256(f"{self.seed}:{scene_id}".encode()).digest()
         return int.from_bytes(digest[:8], "big") / 2**64 < self.val_fraction
 
+    def frames(self, frame_ids: list[str], scene_ids: list[str], side: Literal["heldout", "train"]) -> list[str]:
+        """The ids of ``frame_ids`` (in order; ``scene_ids`` their scenes) on one ``side`` of the
+        split: the held-out scenes' frames or the training scenes'. An empty side is a
+        :class:`~labelfactory.errors.ConfigError` naming the fix."""
+        held = side == "heldout"
+        chosen = [f for f, s in zip(frame_ids, scene_ids) if self.is_val(s) == held]
+        if not chosen:
+            raise ConfigError(
+                "no held-out frames: every measurement would be on training frames" if held
+                else "no training frames: every scene is held out", where="holdout",
+                fix="list scenes in holdout.val_scenes, raise holdout.val_fraction or use more scenes" if held
+                else "lower holdout.val_fraction or remove scenes from holdout.val_scenes")
+        return chosen
+
     def hash_view(self) -> dict:
         """The section as cache keys hash it (an empty ``val_scenes`` leaves the key as it was)."""
         data = self.model_dump(mode="json")

@@ -76,17 +76,12 @@ def select_frames(frames_tbl: pa.Table, holdout, which: str) -> tuple[list[str] 
     what was scored; an empty set is an error naming the fix."""
     if which not in FRAME_SETS:
         raise ConfigError(f"no frame set {which!r}", where="--frames", fix=f"use one of {', '.join(FRAME_SETS)}")
-    ids = frames_tbl.column("frame_id").to_pylist()
-    is_val = [holdout.is_val(s) for s in frames_tbl.column("scene_id").to_pylist()]
-    val = [f for f, v in zip(ids, is_val) if v]
+    ids, scenes = frames_tbl.column("frame_id").to_pylist(), frames_tbl.column("scene_id").to_pylist()
     if which == "all":
-        return None, (f"Scored frames: all {len(ids)} ({len(val)} of held-out scenes, {len(ids) - len(val)} of training "
+        val = sum(holdout.is_val(s) for s in scenes)
+        return None, (f"Scored frames: all {len(ids)} ({val} of held-out scenes, {len(ids) - val} of training "
                       "scenes, whose labels the learned stages trained on; `--frames heldout` scores the held-out ones alone).")
-    chosen = val if which == "heldout" else [f for f, v in zip(ids, is_val) if not v]
-    if not chosen:
-        raise ConfigError(f"the run has no {'held-out' if which == 'heldout' else 'training'} frames to score",
-                          where="holdout", fix="list scenes in holdout.val_scenes or raise holdout.val_fraction"
-                          if which == "heldout" else "lower holdout.val_fraction or remove scenes from holdout.val_scenes")
+    chosen = holdout.frames(ids, scenes, "heldout" if which == "heldout" else "train")
     what = "held-out scenes (nothing trained on them)" if which == "heldout" else "training scenes"
     return chosen, f"Scored frames: the {len(chosen)} of {len(ids)} frames of {what}."
 

@@ -34,7 +34,6 @@ import pyarrow.compute as pc
 
 from labelfactory.classes import CLASSES, HALF_TURN_SYMMETRIC, HEADINGLESS, Split
 from labelfactory.data.rows import frame_from_row, gt_table
-from labelfactory.errors import StageError
 from labelfactory.eval.constants import CVPR_2019_CLASS_RANGE
 from labelfactory.eval.nuscenes import angle_diff, box_errors, mean_error
 from labelfactory.geometry.boxes import BOX_COLUMNS
@@ -57,12 +56,10 @@ def val_frames(frames_tbl: pa.Table, holdout) -> list[str]:
 
 
 def held_out_frames(frames_tbl: pa.Table, holdout) -> list[str]:
-    """:func:`val_frames`, or a :class:`StageError` naming the fix when no scene is held out."""
-    frames = val_frames(frames_tbl, holdout)
-    if not frames:
-        raise StageError("no held-out frames: every measurement would be on training frames", where="holdout",
-                         fix="list scenes in holdout.val_scenes, raise holdout.val_fraction or use more scenes")
-    return frames
+    """:func:`val_frames`, or a :class:`~labelfactory.errors.ConfigError` naming the fix when no scene
+    is held out (:meth:`~labelfactory.config.HoldoutSection.frames`)."""
+    return holdout.frames(frames_tbl.column("frame_id").to_pylist(), frames_tbl.column("scene_id").to_pylist(),
+                          "heldout")
 
 
 def _read(run_dir: Path, stage: str) -> pa.Table:

@@ -81,6 +81,21 @@ def test_holdout_warnings_name_an_empty_side(holdout, expect):
     assert holdout_warnings(HoldoutSection(val_fraction=0.0, val_scenes=["a"]), ["a", "b", "c"]) == []
 
 
+def test_holdout_frames_of_each_side_and_an_empty_side_names_the_fix():
+    from labelfactory.errors import ConfigError
+
+    h = HoldoutSection(val_fraction=0.0, val_scenes=["b"])
+    frames, scenes = ["f1", "f2", "f3", "f4"], ["a", "b", "a", "b"]
+    assert h.frames(frames, scenes, "heldout") == ["f2", "f4"]
+    assert h.frames(frames, scenes, "train") == ["f1", "f3"]
+    with pytest.raises(ConfigError, match="no held-out frames") as err:
+        HoldoutSection(val_fraction=0.0).frames(frames, scenes, "heldout")
+    assert "holdout.val_scenes" in err.value.fix
+    with pytest.raises(ConfigError, match="no training frames") as err:
+        HoldoutSection(val_fraction=0.0, val_scenes=["a", "b"]).frames(frames, scenes, "train")
+    assert "holdout.val_fraction" in err.value.fix
+
+
 def test_run_and_status_warn_when_nothing_is_held_out(small_dataset, tmp_path):
     args = [*set_args(tmp_path / "run", small_dataset, 2), "--set", "holdout.val_fraction=0.0"]
     ran = invoke("run", *args, "--until", "ingest")

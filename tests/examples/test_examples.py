@@ -137,10 +137,10 @@ def test_the_heldout_table_measures_on_the_held_out_scenes_only(example_runs, tm
 
 
 def test_the_heldout_table_refuses_a_run_without_held_out_scenes(example_runs):
-    from labelfactory.errors import StageError
+    from labelfactory.errors import ConfigError
     from labelfactory.report.heldout import heldout_table
 
-    with pytest.raises(StageError, match="no held-out frames"):
+    with pytest.raises(ConfigError, match="no held-out frames"):
         heldout_table(example_runs("nuscenes"))
 
 
