@@ -87,7 +87,7 @@ def track_run_scene(ctx: SceneContext[TrackConfig]) -> pa.Table:
 
 STAGE = Stage(
     name="track",
-    version="4",
+    version="5",
     kind="scene",
     config_type=TrackConfig,
     inputs=("ingest", "fuse"),

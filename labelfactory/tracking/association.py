@@ -12,8 +12,8 @@ observed centres (m). A pair is allowed only when
   deviation), capped at ``gate_m + max_speed * dt`` (no object moves faster than ``max_speed``).
 
 Births and deaths have hysteresis: an unassigned box starts a *tentative* track, which becomes
-*confirmed* after ``confirm_hits`` observations; a tentative track dies after
-``tentative_misses`` frames without a box, a confirmed one after ``max_gap_s`` seconds without one.
+*confirmed* after ``confirm_hits`` observations; a tentative track survives up to
+``tentative_misses`` frames in a row without a box, a confirmed one up to ``max_gap_s`` seconds.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ class AssociationConfig(Section):
     size_ratio: float = Field(default=2.5, ge=1.0)
     #: observations that turn a tentative track into a confirmed one.
     confirm_hits: int = Field(default=2, ge=1)
-    #: frames without a box after which a tentative track dies.
-    tentative_misses: int = Field(default=1, ge=0)
+    #: frames in a row without a box a tentative track survives (2: a far object seen every third frame links up).
+    tentative_misses: int = Field(default=2, ge=0)
     #: seconds without a box after which a confirmed track dies.
     max_gap_s: float = Field(default=2.0, ge=0.0)
     #: lists of classes that may share a track (e.g. [["car", "truck"]]); empty = one group per class.

@@ -48,14 +48,19 @@ def test_occlusion_gap_is_bridged_and_a_long_absence_is_a_new_track():
     assert len(set(_tracks(frames, boxes).tolist())) == 2
 
 
-def test_tentative_track_dies_at_its_second_miss_confirmed_one_does_not():
+def test_tentative_track_dies_after_tentative_misses_confirmed_one_does_not():
     n = 8
     blip = dict(cls="bus", size=(11, 2.9, 3.5), track=[(30, 0, 0)] * n, seen=lambda k: k in (0, 3))
     frames, boxes, _ = scene(ego_poses(n, speed=0.0), [blip])
-    assert len(set(_tracks(frames, boxes).tolist())) == 2, "one hit then two misses: the tentative track died"
+    one_miss = AssociationConfig(tentative_misses=1)
+    assert len(set(_tracks(frames, boxes, one_miss).tolist())) == 2, "one hit then two misses: the tentative track died"
+    assert len(set(_tracks(frames, boxes).tolist())) == 1, "the default (2) bridges two misses of a single sighting"
+    far = dict(blip, seen=lambda k: k in (0, 4))
+    frames, boxes, _ = scene(ego_poses(n, speed=0.0), [far])
+    assert len(set(_tracks(frames, boxes).tolist())) == 2, "three misses: the tentative track died"
     steady = dict(blip, seen=lambda k: k in (0, 1, 4))
     frames, boxes, _ = scene(ego_poses(n, speed=0.0), [steady])
-    assert len(set(_tracks(frames, boxes).tolist())) == 1, "a confirmed track survives two misses (1 s < max_gap_s)"
+    assert len(set(_tracks(frames, boxes, one_miss).tolist())) == 1, "a confirmed track survives two misses (1 s < max_gap_s)"
 
 
 def test_static_row_of_barriers_seen_from_a_moving_ego():
