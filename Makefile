@@ -14,7 +14,7 @@ LFRUN    = $(LF) $(1) --config $(CONFIG) --set 'run.dir="$(RUN)"' $(ARGS)
 STAMP   := $(VENV)/.installed
 STAGES  := $(filter-out __init__,$(basename $(notdir $(wildcard stages/[a-z]*.py))))  # stage modules
 
-.PHONY: help setup demo test bench clean status viz report eval pool ablation lifting real-lifting $(STAGES)
+.PHONY: help setup demo test bench clean status viz report eval pool ablation ablation-sweeps lifting real-lifting $(STAGES)
 
 help:  ## [instant] list targets with their rough cost on 2 cores
 	@grep -E '^[a-zA-Z0-9_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-16s %s\n", $$1, $$2}'
@@ -76,6 +76,11 @@ pool: $(STAMP)  ## [~15 min] label-pool measurement: GBS vs local vs global vs f
 ablation: CONFIG = configs/novel4.toml
 ablation: RUN = runs/novel4
 ablation: $(STAMP)  ## [~15 min after pool] the open-world ablation (a)-(e) on synthetic novel4
+	$(call LFRUN,experiment ablation)
+
+ablation-sweeps: CONFIG = configs/novel4-sweeps.toml
+ablation-sweeps: RUN = runs/novel4-sweeps
+ablation-sweeps: $(STAMP)  ## [~90 min, 2 cores] the ablation with 10-sweep LiDAR and the student's velocity head (novel4's keyframes)
 	$(call LFRUN,experiment ablation)
 
 lifting: $(STAMP)  ## [minutes] fnp vs default vs discovery on 200 synthetic novel4 frames
