@@ -30,6 +30,7 @@ the pillars see each point's time lag; predict reads the frames with the same ``
 from __future__ import annotations
 
 import functools
+import logging
 from dataclasses import dataclass
 from typing import Literal
 
@@ -51,6 +52,8 @@ from labelfactory.models.threads import section_threads
 from labelfactory.models.train import fit_items
 from labelfactory.runtime.stage import FitContext, Stage
 from labelfactory.schemas.codecs import read_boxes
+
+log = logging.getLogger(__name__)
 
 
 class StudentTrainConfig(TrainConfig):
@@ -97,6 +100,9 @@ class StudentItem:
 
 def training_items(ctx: FitContext[StudentStageConfig], cfg: StudentStageConfig, hpd: bool) -> list[StudentItem]:
     split = ctx.split
+    if cfg.labels == "all_gt":
+        log.warning("student: labels = 'all_gt' trains on the GT of the unseen classes (%s): the oracle upper "
+                    "bound, not an open-world result", ", ".join(split.unseen))
     frames = [f.with_sweeps(cfg.sweeps) for f in ctx.frames() if is_train_frame(f, ctx.run_config.holdout)]
     ids = {f.frame_id for f in frames}
     source = {"gbs": "gbs", "pool": "track"}.get(cfg.labels)

@@ -58,13 +58,18 @@ def _unseen_gt(frames, split, min_points: int) -> list:
             if c in split.unseen and n >= min_points]
 
 
-def test_only_the_oracle_trains_on_unseen_gt(chain_run, tmp_path):
-    """labels = "all_gt": every training frame's unseen GT (>= min_gt_points) and the same seen GT;
-    no other variant has an unseen target equal to a GT box."""
+def test_only_the_oracle_trains_on_unseen_gt(chain_run, tmp_path, caplog):
+    """labels = "all_gt": every training frame's unseen GT (>= min_gt_points) and the same seen GT,
+    with a warning saying so; no other variant has an unseen target equal to a GT box."""
     cfg, run_dir = chain_run
     split = cfg.classes.split_obj()
-    oracle, _, _ = _items(cfg, run_dir, tmp_path, "all_gt")
-    seen, _, _ = _items(cfg, run_dir, tmp_path, "seen_gt")
+    with caplog.at_level("WARNING", logger="labelfactory.stages.student"):
+        oracle, _, _ = _items(cfg, run_dir, tmp_path, "all_gt")
+    assert any("not an open-world result" in r.getMessage() for r in caplog.records), caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="labelfactory.stages.student"):
+        seen, _, _ = _items(cfg, run_dir, tmp_path, "seen_gt")
+    assert not caplog.records, "only the oracle warns"
     want = _unseen_gt([it.frame for it in oracle], split, cfg.student.min_gt_points)
     assert want and sorted(_unseen(oracle, split)) == sorted(want)
     for a, b in zip(seen, oracle):
