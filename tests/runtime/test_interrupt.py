@@ -27,15 +27,16 @@ def _driver(*args: str) -> list[str]:
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
 def test_a_signal_mid_stage_says_what_was_kept_and_how_to_resume(sig, code, tiny_dataset, tmp_path):
     faults = Faults(tmp_path / "plan.json", tmp_path / "faults")
-    faults.plan(STAGE, "slow", seconds=0.3)
+    faults.plan(STAGE, "slow", seconds=1.0)  # 12 one-frame shards: the signal has ~10 s to land mid-stage
     cfg = write_config(tmp_path / "run.toml", tmp_path / "run", tiny_dataset, shard_size=1)
     env = process_env({PLAN_ENV: str(faults.plan_path)})
     proc = subprocess.Popen(_driver("run", "--config", str(cfg), "--until", STAGE), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env)
     stage_dir = tmp_path / "run" / STAGE
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None and len(read_records(stage_dir)) < 2:
+    while time.monotonic() < deadline and proc.poll() is None and len(read_records(stage_dir)) < 1:
         time.sleep(0.01)
+    assert proc.poll() is None, "the stage finished before the signal: the slow fault did not hold it"
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == code, err
