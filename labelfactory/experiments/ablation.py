@@ -82,6 +82,8 @@ class VariantResult:
     seconds: float
     peak_rss_mb: float
     student_info: dict = field(default_factory=dict)
+    #: student and predict were fresh (a rerun): ``seconds`` and ``peak_rss_mb`` are those of the check, not of training.
+    reused: bool = False
 
 
 @dataclass
@@ -132,12 +134,14 @@ def variant_config(config, variant: Variant, run_dir: Path):
     return config_from_dict(data)
 
 
-def _run(config, console=None, **selection) -> None:
+def _run(config, console=None, stages: tuple[str, ...] | None = None, **selection) -> bool:
+    """Run the selection; True when no shard of ``stages`` (default: all it ran) was computed."""
     runner = Runner(config, console=console)
     try:
-        runner.run(**selection)
+        results = runner.run(**selection)
     finally:
         runner.close()
+    return all(r.computed == 0 for r in results if stages is None or r.stage in stages)
 
 
 def shared_stages(runner: Runner) -> list[str]:
@@ -153,7 +157,7 @@ def run_ablation(config, variants: tuple[Variant, ...] = VARIANTS, out_dir: Path
     shared = shared_stages(Runner(config, console=console))
     t0 = time.time()
     with PeakMemory() as base_mem:
-        _run(config, console, only=shared)
+        base_reused = _run(config, console, only=shared)
     base_seconds = time.time() - t0
     base_store = RunStore(base)
     frames_tbl = base_store.read_table("ingest")
@@ -168,14 +172,15 @@ def run_ablation(config, variants: tuple[Variant, ...] = VARIANTS, out_dir: Path
         vcfg = variant_config(config, variant, vdir)
         t0 = time.time()
         with PeakMemory() as mem:
-            _run(vcfg, console, until="predict")  # shared stages are fresh links; student and predict run
+            # shared stages are fresh links (c and d recompute their pass-through track); student and predict run
+            reused = _run(vcfg, console, VARIANT_STAGES, until="predict")
         seconds = time.time() - t0
         metrics = eval_tables(frames_tbl, vstore.read_table("predict"), frames, config.dataset)
         info = vstore.read_artifact_info("student")
-        results.append(VariantResult(variant, vdir, metrics, seconds, mem.peak, info))
+        results.append(VariantResult(variant, vdir, metrics, seconds, mem.peak, info, reused))
     table = comparison_table({r.variant.label: r.metrics for r in results}, split)
-    md = _markdown(config, results, table, len(frames), base_seconds, base_mem.peak)
-    summary = _summary(config, results, len(frames), base_seconds, base_mem.peak)
+    md = _markdown(config, results, table, len(frames), base_seconds, base_mem.peak, base_reused)
+    summary = _summary(config, results, len(frames), base_seconds, base_mem.peak, base_reused)
     out_dir = Path(out_dir or base_store.reports_dir("ablation"))
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out_dir / "ablation.md", "json": out_dir / "ablation.json"}
@@ -196,19 +201,20 @@ def oracle_ratios(results: list[VariantResult], split) -> dict[str, float | None
     return {r.variant.name: _num(r.metrics.ap_unseen(split) / oracle) if ok else None for r in results}
 
 
-def _summary(config, results: list[VariantResult], frames: int, base_seconds: float, base_peak: float) -> dict:
+def _summary(config, results: list[VariantResult], frames: int, base_seconds: float, base_peak: float,
+             base_reused: bool = False) -> dict:
     split = config.classes.split_obj()
     ratios = oracle_ratios(results, split)
     return {
         "run": str(config.run.dir), "split": split.name, "unseen": list(split.unseen), "val_frames": frames,
-        "base": {"seconds": round(base_seconds, 1), "peak_rss_mb": round(base_peak, 1)},
+        "base": {"seconds": round(base_seconds, 1), "peak_rss_mb": round(base_peak, 1), "reused": base_reused},
         "variants": [{
             "name": r.variant.name, "label": r.variant.label, "run_dir": str(r.run_dir),
             "mAP": _num(r.metrics.mean_ap), "NDS": _num(r.metrics.nd_score), "AP_seen": _num(r.metrics.ap_seen(split)),
             "AP_unseen": _num(r.metrics.ap_unseen(split)), "AP_unseen_vs_oracle": ratios[r.variant.name],
             "mAVE": _num(r.metrics.tp_errors["vel_err"]), "mAAE": _num(r.metrics.tp_errors["attr_err"]),
             "per_class_AP": {c: _num(v) for c, v in r.metrics.mean_dist_aps.items()},
-            "seconds": round(r.seconds, 1), "peak_rss_mb": round(r.peak_rss_mb, 1),
+            "seconds": round(r.seconds, 1), "peak_rss_mb": round(r.peak_rss_mb, 1), "reused": r.reused,
             "train_frames": r.student_info.get("train_frames"), "unseen_targets": r.student_info.get("unseen_targets"),
         } for r in results],
     }
@@ -218,7 +224,13 @@ def _fmt(value: float | None) -> str:
     return "n/a" if _num(value) is None else f"{value:.3f}"
 
 
-def _markdown(config, results: list[VariantResult], table: str, frames: int, base_seconds: float, base_peak: float) -> str:
+def _cost(seconds: float, peak: float, reused: bool) -> str:
+    """The wall time and peak RSS cells; a reused step's are those of checking it, so they say so."""
+    return f"{seconds:.0f} (reused) | {peak:.0f} (reused)" if reused else f"{seconds:.0f} | {peak:.0f}"
+
+
+def _markdown(config, results: list[VariantResult], table: str, frames: int, base_seconds: float, base_peak: float,
+              base_reused: bool = False) -> str:
     split = config.classes.split_obj()
     ratios = oracle_ratios(results, split)
     lines = [f"# Open-world ablation: {config.run.dir}", "",
@@ -230,6 +242,9 @@ def _markdown(config, results: list[VariantResult], table: str, frames: int, bas
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     lines += [f"| {r.variant.label} | {_fmt(r.metrics.tp_errors['vel_err'])} | {_fmt(r.metrics.tp_errors['attr_err'])} | "
               f"{_fmt(ratios[r.variant.name])} | {r.student_info.get('train_frames')} | {r.student_info.get('unseen_targets')} | "
-              f"{r.seconds:.0f} | {r.peak_rss_mb:.0f} |" for r in results]
-    lines += ["", f"Shared stages (ingest ... fuse, teacher_heatmaps): {base_seconds:.0f} s, peak RSS {base_peak:.0f} MiB."]
+              f"{_cost(r.seconds, r.peak_rss_mb, r.reused)} |" for r in results]
+    lines += ["", f"Shared stages (ingest ... fuse, teacher_heatmaps): {base_seconds:.0f} s, peak RSS {base_peak:.0f} MiB"
+              + (" (reused: the time of checking them)." if base_reused else ".")]
+    if any(r.reused for r in results):
+        lines.append("A row marked reused trained in an earlier call; its training time is in that call's report.")
     return "\n".join(lines) + "\n"

@@ -132,3 +132,9 @@ def test_ablation_shares_upstream_and_trains_each_variant(chain_run, tmp_path):
         assert v["AP_unseen_vs_oracle"] == (None if want is None else pytest.approx(want)), v["name"]
     assert "| variant | mAVE | mAAE | AP_unseen / oracle |" in result.markdown
     assert "| (o) oracle: all-class GT | " in result.markdown
+    assert not any(r.reused for r in result.results) and "(reused)" not in result.markdown
+    again = run_ablation(cfg, variants)  # everything fresh: the cost cells say they are not training's
+    assert all(r.reused for r in again.results) and again.markdown.count("(reused)") == 2 * len(variants)
+    assert "(reused: the time of checking them)" in again.markdown
+    assert [r.metrics.mean_ap for r in again.results] == [r.metrics.mean_ap for r in result.results]
+    assert json.loads(again.paths["json"].read_text())["variants"][0]["reused"] is True
