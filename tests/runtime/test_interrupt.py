@@ -27,14 +27,17 @@ def _driver(*args: str) -> list[str]:
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
 def test_a_signal_mid_stage_says_what_was_kept_and_how_to_resume(sig, code, tiny_dataset, tmp_path):
     faults = Faults(tmp_path / "plan.json", tmp_path / "faults")
-    faults.plan(STAGE, "slow", seconds=1.0)  # 12 one-frame shards: the signal has ~10 s to land mid-stage
+    faults.plan(STAGE, "slow", seconds=0.3)
     cfg = write_config(tmp_path / "run.toml", tmp_path / "run", tiny_dataset, shard_size=1)
     env = process_env({PLAN_ENV: str(faults.plan_path)})
+    # A job started in the background (`cmd &` without job control, as CI wrappers do) inherits an
+    # ignored SIGINT, and Python then never raises KeyboardInterrupt: give the driver the default.
     proc = subprocess.Popen(_driver("run", "--config", str(cfg), "--until", STAGE), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
+                            stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     stage_dir = tmp_path / "run" / STAGE
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None and len(read_records(stage_dir)) < 1:
+    while time.monotonic() < deadline and proc.poll() is None and len(read_records(stage_dir)) < 2:
         time.sleep(0.01)
     assert proc.poll() is None, "the stage finished before the signal: the slow fault did not hold it"
     proc.send_signal(sig)
